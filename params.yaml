@@ -33,7 +33,7 @@ fusion:
   max_distance_m: 15.0           # nearest building accepted for a point outside every footprint
   fallback_size_m: 12.0          # square footprint for unmatched points
 tiles:
-  min_aoi_fraction: 0.5
+  min_aoi_fraction: 0.25
   important_min_damage_px: 2000  # damage pixels (2 m) for a tile to count as important
   split_seed: 7
   val:
@@ -67,10 +67,15 @@ reward:
   time: 0.005
   crash: 500.0
   completion: 50.0
+  target_min_grade: 1            # damage grade counted as a target (1 possibly damaged .. 3 destroyed)
 spawn:
   train: uniform_sector
   test: gaussian_formation
   formation_spacing_m: 250.0
   sigma_lateral_m: 25.0
   sigma_longitudinal_m: 25.0
-  edge_margin_m: 100.0
+  edge_margin_m: 100.0           # uniform_sector: along-edge positions U[margin, L - margin]
+  formation_depth_m: 100.0       # gaussian_formation: ideal points this far inside the entry edge
+  formation_edge: random         # random | north | east | south | west
+  sector_depth_m: 0.0            # uniform_sector: start this far inside the edge (0 = on it)
+  min_spawn_separation_m: 100.0  # redraw a spawn with any pair closer than this

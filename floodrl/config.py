@@ -176,7 +176,7 @@ class SplitCounts:
 class Tiles:
     """Tile selection and the stratified split."""
 
-    min_aoi_fraction: float = 0.5
+    min_aoi_fraction: float = 0.25
     important_min_damage_px: int = 2000
     split_seed: int = 7
     val: SplitCounts = field(default_factory=SplitCounts)
@@ -236,7 +236,20 @@ class Observation:
 
 @dataclass(frozen=True)
 class Reward:
-    """Weights of eq. 3. Penalties (``time``, ``crash``) are given as positive magnitudes."""
+    """Weights of eq. 3. Penalties (``time``, ``crash``) are given as positive magnitudes.
+
+    Attributes:
+        pixel: Per newly covered 2 m cell (dense exploration term).
+        flood: Per newly seen flood cell.
+        damaged: Per newly seen cell of damage grade ``target_min_grade``..2.
+        destroyed: Per newly seen cell of damage grade 3.
+        survival: Per decision (env step) survived.
+        time: Penalty per decision, subtracted.
+        crash: Penalty when the episode ends by a crash (border or separation), subtracted.
+        completion: Bonus when the fleet reaches the mission horizon.
+        target_min_grade: Lowest damage grade (1 possibly damaged, 2 damaged, 3 destroyed) that
+            counts as a target, for the semantic reward and the discovery rate.
+    """
 
     pixel: float = 1e-4
     flood: float = 0.02
@@ -246,6 +259,7 @@ class Reward:
     time: float = 0.005
     crash: float = 500.0
     completion: float = 50.0
+    target_min_grade: int = 1
 
     def __post_init__(self) -> None:
         for name in ("pixel", "flood", "damaged", "destroyed", "survival", "time", "crash",
@@ -254,11 +268,31 @@ class Reward:
                      "must be >= 0 (penalties are positive magnitudes)")
         _require(self.flood < self.damaged < self.destroyed, "reward.flood/damaged/destroyed",
                  "must be ordered flood < damaged < destroyed")
+        _require(self.target_min_grade in (1, 2, 3), "reward.target_min_grade",
+                 "must be 1, 2 or 3")
+
+
+FORMATION_EDGES = ("random", "north", "east", "south", "west")
 
 
 @dataclass(frozen=True)
 class Spawn:
-    """Spawn strategies (paper section 4.3)."""
+    """Spawn strategies (paper section 4.3). Distances in metres.
+
+    Attributes:
+        train: Strategy used for training (``uniform_sector``).
+        test: Strategy used for evaluation (``gaussian_formation``).
+        formation_spacing_m: Spacing of the ideal formation points along the entry edge.
+        sigma_lateral_m: Gaussian noise along the entry edge (gaussian_formation).
+        sigma_longitudinal_m: Gaussian noise across the entry edge, along the heading.
+        edge_margin_m: uniform_sector: positions along an edge are drawn from
+            U[edge_margin_m, L - edge_margin_m] (0 gives the paper's U[0, L]).
+        formation_depth_m: Depth of the ideal formation points inside the entry edge.
+        formation_edge: Entry edge of gaussian_formation: ``random`` (drawn per episode) or
+            one of ``north``, ``east``, ``south``, ``west``.
+        sector_depth_m: Depth inside the edge at which uniform_sector drones start (0 = on it).
+        min_spawn_separation_m: A draw with any pair closer than this is redrawn.
+    """
 
     train: str = "uniform_sector"
     test: str = "gaussian_formation"
@@ -266,6 +300,10 @@ class Spawn:
     sigma_lateral_m: float = 25.0
     sigma_longitudinal_m: float = 25.0
     edge_margin_m: float = 100.0
+    formation_depth_m: float = 100.0
+    formation_edge: str = "random"
+    sector_depth_m: float = 0.0
+    min_spawn_separation_m: float = 100.0
 
     def __post_init__(self) -> None:
         for name in ("train", "test"):
@@ -273,6 +311,13 @@ class Spawn:
                      f"unknown spawn {getattr(self, name)!r}; expected one of {', '.join(SPAWNS)}")
         _require(self.sigma_lateral_m >= 0 and self.sigma_longitudinal_m >= 0,
                  "spawn.sigma_*", "must be >= 0")
+        _require(self.formation_spacing_m >= 0, "spawn.formation_spacing_m", "must be >= 0")
+        for name in ("edge_margin_m", "formation_depth_m", "sector_depth_m",
+                     "min_spawn_separation_m"):
+            _require(getattr(self, name) >= 0, f"spawn.{name}", "must be >= 0")
+        _require(self.formation_edge in FORMATION_EDGES, "spawn.formation_edge",
+                 f"unknown edge {self.formation_edge!r}; expected one of "
+                 f"{', '.join(FORMATION_EDGES)}")
 
 
 @dataclass(frozen=True)
@@ -288,6 +333,14 @@ class Params:
     observation: Observation = field(default_factory=Observation)
     reward: Reward = field(default_factory=Reward)
     spawn: Spawn = field(default_factory=Spawn)
+    # Default factories are lambdas: these sections are defined further down the module.
+    profile: str = "quick"
+    profiles: dict[str, Any] = field(default_factory=lambda: {"quick": {}})
+    policy: Policy = field(default_factory=lambda: Policy())
+    ppo: Ppo = field(default_factory=lambda: Ppo())
+    train: Train = field(default_factory=lambda: Train())
+    evaluate: Evaluate = field(default_factory=lambda: Evaluate())
+    figures: Figures = field(default_factory=lambda: Figures())
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -393,3 +446,197 @@ def load_params(path: str | Path = "params.yaml") -> Params:
     if not isinstance(raw, dict):
         raise ConfigError(f"{path}: expected a mapping of sections")
     return params_from_dict(raw)
+
+
+# --- Learning, evaluation and figures (the experiment issue) --------------------------------
+
+ARCHS = ("paper", "fast")
+DEVICES = ("auto", "cpu", "cuda")
+PROFILE_SECTIONS = ("policy", "ppo", "train", "evaluate", "figures")
+
+
+@dataclass(frozen=True)
+class Policy:
+    """The policy network (paper section 3.5).
+
+    Attributes:
+        arch: ``paper`` — the paper's late-fusion CNN on 96×96 crops (for a GPU); ``fast`` — a
+            small late-fusion CNN on crops averaged down inside the network (for a CPU).
+    """
+
+    arch: str = "fast"
+
+    def __post_init__(self) -> None:
+        _require(self.arch in ARCHS, "policy.arch",
+                 f"unknown architecture {self.arch!r}; expected one of {', '.join(ARCHS)}")
+
+
+@dataclass(frozen=True)
+class Ppo:
+    """Stable-Baselines3 PPO hyperparameters (names as in ``stable_baselines3.PPO``).
+
+    Attributes:
+        learning_rate: Adam step size.
+        n_steps: Decisions collected per environment per rollout.
+        batch_size: Minibatch size in samples.
+        n_epochs: Passes over each rollout.
+        gamma: Discount per decision (0.8 s).
+        gae_lambda: GAE parameter.
+        clip_range: PPO clipping of the probability ratio.
+        ent_coef: Entropy bonus weight.
+        vf_coef: Value-loss weight.
+        max_grad_norm: Gradient clipping norm.
+        target_kl: Early stop of an update past this KL, or None.
+        normalize_reward: Scale rewards by a running estimate of the return's standard
+            deviation (SB3 ``VecNormalize(norm_obs=False)``); observations are never normalised.
+    """
+
+    learning_rate: float = 3e-4
+    n_steps: int = 64
+    batch_size: int = 256
+    n_epochs: int = 4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_range: float = 0.2
+    ent_coef: float = 0.01
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    target_kl: float | None = None
+    normalize_reward: bool = True
+
+    def __post_init__(self) -> None:
+        _require(self.learning_rate > 0, "ppo.learning_rate", "must be > 0")
+        _require(self.n_steps >= 1, "ppo.n_steps", "must be >= 1")
+        _require(self.batch_size >= 2, "ppo.batch_size", "must be >= 2")
+        _require(self.n_epochs >= 1, "ppo.n_epochs", "must be >= 1")
+        _require(0 < self.gamma <= 1, "ppo.gamma", "must be in (0, 1]")
+        _require(0 <= self.gae_lambda <= 1, "ppo.gae_lambda", "must be in [0, 1]")
+        _require(self.clip_range > 0, "ppo.clip_range", "must be > 0")
+        _require(self.ent_coef >= 0, "ppo.ent_coef", "must be >= 0")
+        _require(self.vf_coef >= 0, "ppo.vf_coef", "must be >= 0")
+        _require(self.max_grad_norm > 0, "ppo.max_grad_norm", "must be > 0")
+        _require(self.target_kl is None or self.target_kl > 0, "ppo.target_kl",
+                 "must be > 0 or null")
+
+
+@dataclass(frozen=True)
+class Train:
+    """The training run.
+
+    Attributes:
+        total_timesteps: Environment decisions to train for (summed over environments).
+        n_envs: Environments stepped together in one process.
+        seed: Seed of PPO, the networks and the training environments.
+        torch_threads: Threads torch may use; 0 = one per CPU core.
+        device: ``auto`` (CUDA when present), ``cpu`` or ``cuda``.
+        eval_every_steps: Validation every this many decisions; the best model is kept.
+        eval_seeds: Episodes per validation tile at each validation.
+        max_crash_rate: A validation counts for the best model only when its crash rate is at
+            most this; if none qualifies, the safest (then most discovering) one is kept.
+        checkpoint_every_steps: A resumable checkpoint every this many decisions.
+        progress_bar: Show a tqdm progress bar on stderr.
+    """
+
+    total_timesteps: int = 350_000
+    n_envs: int = 16
+    seed: int = 0
+    torch_threads: int = 2
+    device: str = "auto"
+    eval_every_steps: int = 25_000
+    eval_seeds: int = 4
+    max_crash_rate: float = 0.05
+    checkpoint_every_steps: int = 25_000
+    progress_bar: bool = True
+
+    def __post_init__(self) -> None:
+        _require(self.total_timesteps >= 1, "train.total_timesteps", "must be >= 1")
+        _require(self.n_envs >= 1, "train.n_envs", "must be >= 1")
+        _require(self.torch_threads >= 0, "train.torch_threads", "must be >= 0")
+        _require(self.device in DEVICES, "train.device",
+                 f"unknown device {self.device!r}; expected one of {', '.join(DEVICES)}")
+        _require(self.eval_every_steps >= 1, "train.eval_every_steps", "must be >= 1")
+        _require(self.eval_seeds >= 1, "train.eval_seeds", "must be >= 1")
+        _require(0 <= self.max_crash_rate <= 1, "train.max_crash_rate", "must be in [0, 1]")
+        _require(self.checkpoint_every_steps >= 1, "train.checkpoint_every_steps", "must be >= 1")
+
+
+@dataclass(frozen=True)
+class Evaluate:
+    """The test evaluation (paper section 5.2).
+
+    Attributes:
+        n_seeds: Episodes per test tile and method.
+        seed: First episode seed; episode ``k`` of every tile uses ``seed + k`` for every method,
+            so all methods meet the same spawns.
+        deterministic: Take the policy's most likely action instead of sampling.
+        confidence: Level of the reported intervals.
+    """
+
+    n_seeds: int = 20
+    seed: int = 100_000
+    deterministic: bool = True
+    confidence: float = 0.95
+
+    def __post_init__(self) -> None:
+        _require(self.n_seeds >= 1, "evaluate.n_seeds", "must be >= 1")
+        _require(self.seed >= 0, "evaluate.seed", "must be >= 0")
+        _require(0 < self.confidence < 1, "evaluate.confidence", "must be in (0, 1)")
+
+
+@dataclass(frozen=True)
+class Figures:
+    """The paper figures.
+
+    Attributes:
+        tile: Test tile id for Fig. 2, 6 and the GIF; None = the test tile with most damage.
+        seed: Episode seed of Fig. 2, 6 and the GIF (an evaluation seed offset).
+        n_spawn_samples: Episodes drawn per spawn strategy for Fig. 3.
+        gif_fps: Frames per second of the GIF.
+        gif_every: Keep every this many physics steps as a GIF frame.
+        dpi: Resolution of the PNG figures.
+    """
+
+    tile: str | None = None
+    seed: int = 0
+    n_spawn_samples: int = 40
+    gif_fps: int = 12
+    gif_every: int = 4
+    dpi: int = 110
+
+    def __post_init__(self) -> None:
+        _require(self.seed >= 0, "figures.seed", "must be >= 0")
+        _require(self.n_spawn_samples >= 1, "figures.n_spawn_samples", "must be >= 1")
+        _require(self.gif_fps >= 1, "figures.gif_fps", "must be >= 1")
+        _require(self.gif_every >= 1, "figures.gif_every", "must be >= 1")
+        _require(self.dpi >= 20, "figures.dpi", "must be >= 20")
+
+
+def apply_profile(params: Params) -> Params:
+    """Apply ``profiles[profile]`` on top of the learning sections.
+
+    A profile is a mapping ``{section: {key: value}}`` over :data:`PROFILE_SECTIONS`; its values
+    replace those of the sections as written in ``params.yaml`` (so under ``profile: paper`` a
+    ``-S ppo.x=...`` on a key the profile also sets has no effect). ``quick`` may be empty.
+
+    Raises:
+        ConfigError: On an unknown profile, section or key, or a value out of range.
+    """
+    if params.profile not in params.profiles:
+        known = ", ".join(sorted(params.profiles)) or "none defined"
+        raise ConfigError(f"params: profile: unknown profile {params.profile!r}; "
+                          f"expected one of {known}")
+    overrides = params.profiles[params.profile] or {}
+    if not isinstance(overrides, dict):
+        raise ConfigError(f"params: profiles.{params.profile}: expected a mapping")
+    changes: dict[str, Any] = {}
+    for section, values in overrides.items():
+        name = f"profiles.{params.profile}.{section}"
+        if section not in PROFILE_SECTIONS:
+            raise ConfigError(f"params: {name}: a profile may only set "
+                              f"{', '.join(PROFILE_SECTIONS)}")
+        if not isinstance(values, dict):
+            raise ConfigError(f"params: {name}: expected a mapping")
+        current = dataclasses.asdict(getattr(params, section))
+        current.update(values)
+        changes[section] = from_dict(type(getattr(params, section)), current, prefix=name)
+    return dataclasses.replace(params, **changes)

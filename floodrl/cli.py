@@ -1,0 +1,49 @@
+"""The common frame of every ``pipeline`` CLI: params, logging, one-line errors."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from floodrl.config import ConfigError, Params, load_params
+
+# Errors a user can act on: printed as one line, exit status 1, no traceback.
+USER_ERRORS: tuple[type[BaseException], ...] = (
+    ConfigError,
+    ValueError,
+    FileNotFoundError,
+    RuntimeError,
+)
+
+
+def stage_main(
+    description: str, run: Callable[[Params, Path], Any], argv: list[str] | None = None
+) -> int:
+    """Parse ``--params``/``--root``, validate the params once, run one stage.
+
+    Args:
+        description: One line for ``--help``.
+        run: The stage: ``run(params, root)``.
+        argv: Arguments (default: ``sys.argv[1:]``).
+
+    Returns:
+        Process exit status (0 on success, 1 on a user error).
+    """
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--params", type=Path, default=Path("params.yaml"))
+    parser.add_argument("--root", type=Path, default=Path("."))
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        params = load_params(
+            args.root / args.params if not args.params.is_absolute() else args.params
+        )
+        run(params, args.root.resolve())
+    except USER_ERRORS as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    return 0

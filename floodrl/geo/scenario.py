@@ -1,0 +1,113 @@
+"""Scenario dispatch: where the raw files of ``data.scenario`` come from.
+
+* ``synthetic`` — generated from the seed, in the real sources' formats, into ``raw_dir``.
+* ``ahr2021`` — downloaded (cached, resumable, checksummed) into ``cache_dir``.
+* ``local`` — the user's own files, referenced where they lie.
+
+Each returns a :class:`SourceManifest`, the small JSON file the later stages read.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from floodrl.config import Data
+from floodrl.geo.sources import SourceError
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SourceManifest:
+    """Paths of a scenario's raw sources.
+
+    Attributes:
+        scenario: ``synthetic``, ``ahr2021`` or ``local``.
+        ems: EMS product folders or vector zips.
+        osm: OSM file, or None.
+        dem: DEM rasters, possibly empty.
+    """
+
+    scenario: str
+    ems: list[str]
+    osm: str | None = None
+    dem: list[str] = field(default_factory=list)
+
+    def write(self, path: Path) -> Path:
+        """Write as JSON (temporary file, then rename)."""
+        path.parent.mkdir(parents=True, exist_ok=True)
+        temporary = path.with_name(f".{path.name}.tmp")
+        temporary.write_text(json.dumps(asdict(self), indent=2) + "\n")
+        os.replace(temporary, path)
+        return path
+
+    @classmethod
+    def read(cls, path: Path) -> SourceManifest:
+        """Read a manifest written by :meth:`write`."""
+        if not path.exists():
+            raise SourceError(f"{path}: source manifest not found (run `dvc repro fetch`)")
+        try:
+            raw = json.loads(path.read_text())
+            return cls(**raw)
+        except (json.JSONDecodeError, TypeError) as error:
+            raise SourceError(f"{path}: not a source manifest: {error}") from None
+
+
+def _local_path(value: str | None, key: str, root: Path) -> str | None:
+    if value is None:
+        return None
+    path = (root / value) if not Path(value).is_absolute() else Path(value)
+    if not path.exists():
+        raise SourceError(f"{value}: file given as {key} not found")
+    return str(path)
+
+
+def prepare_scenario(
+    data: Data, raw_dir: Path, cache_dir: Path, root: Path, progress: bool = True
+) -> SourceManifest:
+    """Produce the raw sources of ``data.scenario``.
+
+    Args:
+        data: The ``data`` section of the params.
+        raw_dir: Folder for generated files (the stage output).
+        cache_dir: Persistent download cache (kept between runs).
+        root: Repository root; relative ``data.local.*`` paths are resolved against it.
+        progress: Show progress bars on downloads.
+
+    Raises:
+        SourceError: On a missing local file; download errors propagate as DownloadError.
+    """
+    if data.scenario == "synthetic":
+        from floodrl.geo.synthetic import write_synthetic_scenario
+
+        paths = write_synthetic_scenario(raw_dir / "synthetic", data.synthetic, data.seed)
+        return SourceManifest("synthetic", [str(paths.ems_dir)], str(paths.osm), [str(paths.dem)])
+    if data.scenario == "ahr2021":
+        from floodrl.geo.ahr2021 import fetch_ahr2021
+
+        fetched = fetch_ahr2021(data.ahr2021, cache_dir / "ahr2021", progress=progress)
+        return SourceManifest(
+            "ahr2021",
+            [str(p) for p in fetched.ems_dirs],
+            str(fetched.osm) if fetched.osm else None,
+            [str(p) for p in fetched.dem_tiles],
+        )
+    if data.scenario == "local":
+        ems = _local_path(data.local.ems, "data.local.ems", root)
+        if ems is None:
+            raise SourceError("data.local.ems: required when data.scenario=local")
+        osm = _local_path(data.local.osm, "data.local.osm", root)
+        dem = _local_path(data.local.dem, "data.local.dem", root)
+        if osm is None:
+            logger.warning(
+                "data.local.osm not set: roads/water from EMS layers, "
+                "fixed-size building footprints"
+            )
+        if dem is None:
+            logger.warning("data.local.dem not set: the terrain layer is 0 everywhere")
+        return SourceManifest("local", [ems], osm, [dem] if dem else [])
+    raise SourceError(f"data.scenario: unknown scenario {data.scenario!r}")

@@ -1,0 +1,1099 @@
+"""The procedural Ahr-like valley (scenario ``synthetic``), written in the real sources' formats.
+
+A seeded generator builds, in metres in EPSG:25832 near the real Ahr, a winding main valley with
+ridges and side valleys, a river in the valley floor, a main road beside it, side-valley roads,
+village streets and farm/forest tracks, villages of rectangular buildings aligned with their
+streets, scattered farms, a flood extent from the height above the river channel (HAND) and
+building damage grades from flood depth and distance to the river. It then writes exactly what
+the real sources deliver, so the same readers consume it:
+
+* ``ems/SYNTH001_AOI01_GRA_PRODUCT_<layer>_r1_v1.json`` — Copernicus EMS-style GeoJSON in
+  CRS84 lon/lat (layers ``areaOfInterestA``, ``builtUpP``, ``observedEventA``,
+  ``transportationL``, ``hydrographyA``) with the real property names and values;
+* ``osm/synthetic.osm`` — OSM XML 0.6 with buildings, highways and waterways;
+* ``dem/synthetic_dem.tif`` — a float32 GeoTIFF in EPSG:4326 on the Copernicus GLO-30 grid
+  (1″ × 1.5″ at this latitude), nodata -32768.
+
+The valley's orientation, meanders and village positions are drawn from the seed, so rivers and
+villages fall anywhere inside any 1 km tile: there is no bias toward tile centres.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import rasterio
+import shapely
+from numpy.typing import NDArray
+from pyproj import Transformer
+from rasterio.features import shapes
+from rasterio.transform import Affine
+from scipy import ndimage
+from scipy.spatial import cKDTree
+from shapely.geometry import LineString, Point, Polygon, box
+from shapely.geometry import shape as as_shape
+
+from floodrl.config import SyntheticData
+
+__all__ = ["SyntheticPaths", "write_synthetic_scenario", "EMS_PRODUCT", "UTM_CRS"]
+
+Arr = NDArray[Any]
+
+UTM_CRS = "EPSG:25832"
+EMS_PRODUCT = "SYNTH001_AOI01_GRA_PRODUCT"
+ORIGIN_E = 355_000.0  # south-west corner of the AOI's bounding box, metres (near the real Ahr)
+ORIGIN_N = 5_590_000.0
+MAX_AREA_KM2 = 1000.0
+GEN_MARGIN_M = 500.0  # features are generated this far beyond the AOI's bounding box
+OSM_MARGIN_M = 300.0  # the OSM extract covers the AOI box plus this, like a bbox query
+DEM_MARGIN_M = 600.0
+FLOOD_RES_M = 10.0  # grid on which the flood extent is computed and polygonised
+STEP_M = 5.0  # vertex spacing of the generated centre lines
+CHANNEL_DEPTH_M = 1.2  # river water level below the valley-floor base
+SLOPE_LENGTH_M = 320.0  # e-folding length of the valley sides
+DEM_DLAT = 1.0 / 3600.0  # Copernicus GLO-30 spacing between 50° and 60° N: 1″ × 1.5″
+DEM_DLON = 1.5 / 3600.0
+DEM_NODATA = -32768.0
+
+ROAD_HALF_WIDTH_M = {"primary": 4.0, "secondary": 3.0, "residential": 2.75, "track": 1.5}
+ROAD_INFO = {
+    "primary": "21120-Primary Road",
+    "secondary": "21121-Secondary Road",
+    "residential": "21122-Local Road",
+    "track": "21124-Cart Track",
+}
+RESIDENTIAL_TAGS = ("house", "detached", "residential", "apartments", "farm")
+GRADES = ("Possibly damaged", "Damaged", "Destroyed")
+
+
+@dataclass(frozen=True)
+class SyntheticPaths:
+    """Where :func:`write_synthetic_scenario` put the raw files.
+
+    Attributes:
+        ems_dir: Folder with the EMS-style GeoJSON layers.
+        osm: OSM XML file.
+        dem: GeoTIFF DEM.
+    """
+
+    ems_dir: Path
+    osm: Path
+    dem: Path
+
+
+# --------------------------------------------------------------------------------------------
+# Geometry primitives
+
+
+class _Line:
+    """A densely sampled centre line in metres, with arc length, unit tangents and normals.
+
+    Attributes:
+        xy: ``(N, 2)`` vertices, metres (EPSG:25832).
+        t: ``(N,)`` arc length from the first vertex, metres.
+        tangent: ``(N, 2)`` unit tangents.
+        normal: ``(N, 2)`` unit normals (tangent rotated +90°).
+    """
+
+    def __init__(self, xy: Arr) -> None:
+        self.xy = np.asarray(xy, dtype=np.float64)
+        seg = np.hypot(*np.diff(self.xy, axis=0).T)
+        self.t = np.concatenate([[0.0], np.cumsum(seg)])
+        tan = np.gradient(self.xy, axis=0)
+        tan /= np.maximum(np.hypot(tan[:, 0], tan[:, 1]), 1e-12)[:, None]
+        self.tangent = tan
+        self.normal = np.stack([-tan[:, 1], tan[:, 0]], axis=1)
+        self._tree: cKDTree | None = None
+
+    @property
+    def length(self) -> float:
+        """Total length in metres."""
+        return float(self.t[-1])
+
+    @property
+    def tree(self) -> cKDTree:
+        """KD-tree of the vertices (built on first use)."""
+        if self._tree is None:
+            self._tree = cKDTree(self.xy)
+        return self._tree
+
+    def sample(self, t: Arr) -> tuple[Arr, Arr, Arr]:
+        """Points, unit tangents and unit normals at arc lengths ``t`` (metres)."""
+        t = np.clip(np.asarray(t, dtype=np.float64), 0.0, self.length)
+        xy = np.stack([np.interp(t, self.t, self.xy[:, 0]), np.interp(t, self.t, self.xy[:, 1])],
+                      axis=1)
+        tan = np.stack([np.interp(t, self.t, self.tangent[:, 0]),
+                        np.interp(t, self.t, self.tangent[:, 1])], axis=1)
+        tan /= np.maximum(np.hypot(tan[:, 0], tan[:, 1]), 1e-12)[:, None]
+        return xy, tan, np.stack([-tan[:, 1], tan[:, 0]], axis=1)
+
+    def resampled(self, step: float = STEP_M) -> _Line:
+        """The same line with vertices every ``step`` metres."""
+        n = max(2, int(math.ceil(self.length / step)) + 1)
+        xy, _, _ = self.sample(np.linspace(0.0, self.length, n))
+        return _Line(xy)
+
+    def piece(self, t0: float, t1: float) -> _Line:
+        """The part between arc lengths ``t0`` and ``t1`` (metres)."""
+        n = max(2, int(math.ceil((t1 - t0) / STEP_M)) + 1)
+        xy, _, _ = self.sample(np.linspace(t0, t1, n))
+        return _Line(xy)
+
+
+def _curve(start: Arr, heading: float, length: float, rng: np.random.Generator,
+           wiggle_rad: float, wavelength_m: float) -> _Line:
+    """A gently winding line from ``start``: heading oscillates by ``wiggle_rad`` radians."""
+    n = max(2, int(length / STEP_M) + 1)
+    t = np.linspace(0.0, length, n)
+    phase = rng.uniform(0, 2 * np.pi)
+    head = heading + wiggle_rad * (np.sin(2 * np.pi * t / wavelength_m + phase) - np.sin(phase))
+    steps = np.stack([np.cos(head), np.sin(head)], axis=1) * (length / (n - 1))
+    xy = np.asarray(start, dtype=np.float64)[None, :] + np.concatenate(
+        [[[0.0, 0.0]], np.cumsum(steps[:-1], axis=0)])
+    return _Line(xy)
+
+
+class _Waves:
+    """A smooth random field: a sum of plane waves with unit standard deviation.
+
+    Args:
+        rng: Random generator.
+        n: Number of waves.
+        lam_min: Shortest wavelength, metres.
+        lam_max: Longest wavelength, metres.
+        exponent: Amplitude grows with wavelength as ``lambda ** exponent``.
+    """
+
+    def __init__(self, rng: np.random.Generator, n: int, lam_min: float, lam_max: float,
+                 exponent: float) -> None:
+        lam = np.exp(rng.uniform(np.log(lam_min), np.log(lam_max), n))
+        ang = rng.uniform(0, 2 * np.pi, n)
+        self.k = (2 * np.pi / lam)[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+        self.phase = rng.uniform(0, 2 * np.pi, n)
+        amp = lam**exponent
+        self.amp = amp / np.sqrt(np.sum(amp**2) / 2.0)
+
+    def __call__(self, pts: Arr) -> Arr:
+        """Field values at ``(N, 2)`` points (metres, EPSG:25832)."""
+        rel = pts - np.array([ORIGIN_E, ORIGIN_N])
+        out = np.empty(len(rel))
+        for a in range(0, len(rel), 262_144):  # chunks keep the (N, waves) matrix small
+            chunk = rel[a:a + 262_144]
+            out[a:a + 262_144] = np.cos(chunk @ self.k.T + self.phase) @ self.amp
+        return out
+
+
+def _smoothstep(x: Arr) -> Arr:
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+# --------------------------------------------------------------------------------------------
+# The scene
+
+
+@dataclass
+class _Tributary:
+    line: _Line  # from the river outward, metres
+    z0: float  # floor height at the confluence, metres
+    grade: float  # floor gradient, m/m
+    floor_m: float  # half width of the flat floor, metres
+    side_slope: float  # rise of the sides, m/m
+    reach_m: float  # beyond this distance the side valley cannot undercut the main terrain
+    side: int
+
+
+@dataclass
+class _Road:
+    kind: str  # primary | secondary | residential | track
+    line: _Line
+    tags: dict[str, str]
+
+
+class _Terrain:
+    """Analytic terrain: main valley, side valleys, plateau noise and the river channel."""
+
+    def __init__(self, axis: _Line, wf: Arr, zf: Arr, relief: Arr, river: _Line,
+                 river_hw: Arr, river_z: Arr, tributaries: list[_Tributary],
+                 hills: _Waves, detail: _Waves, terrace: _Waves) -> None:
+        self.axis, self.wf, self.zf, self.relief = axis, wf, zf, relief
+        self.river, self.river_hw, self.river_z = river, river_hw, river_z
+        self.tributaries = tributaries
+        self.hills, self.detail, self.terrace = hills, detail, terrace
+
+    def elevation(self, pts: Arr) -> Arr:
+        """Surface height (water level over the channel) at ``(N, 2)`` points, metres."""
+        dv, iv = self.axis.tree.query(pts, workers=-1)
+        wf = self.wf[iv]
+        u = np.maximum(dv - wf, 0.0)
+        ter = 0.5 + 0.5 * np.clip(self.terrace(pts) / 1.5, -1.0, 1.0)
+        # The floor rises gently from the axis to the foot of the slopes, unevenly along the
+        # valley, so part of the floor stays dry at a given water level.
+        floor = 0.5 + 3.0 * np.clip(dv / wf, 0.0, 1.0) * (0.3 + 0.7 * ter)
+        z = self.zf[iv] + floor + self.relief[iv] * (1.0 - np.exp(-((u / SLOPE_LENGTH_M) ** 1.3)))
+        for trib in self.tributaries:
+            d, i = trib.line.tree.query(pts, distance_upper_bound=trib.reach_m, workers=-1)
+            ok = np.isfinite(d)
+            zt = (trib.z0 + trib.grade * trib.line.t[i[ok]]
+                  + trib.side_slope * np.maximum(d[ok] - trib.floor_m, 0.0))
+            z[ok] = np.minimum(z[ok], zt)
+        rough = 28.0 * self.hills(pts) + 3.0 * self.detail(pts)
+        z += rough * _smoothstep(u / 250.0)
+        dr, ir = self.river.tree.query(pts, distance_upper_bound=40.0, workers=-1)
+        wet = np.isfinite(dr)
+        wet[wet] = dr[wet] < self.river_hw[ir[wet]]
+        z[wet] = np.minimum(z[wet], self.river_z[ir[wet]])
+        return z
+
+    def hand(self, pts: Arr, corridor_m: float) -> tuple[Arr, Arr, Arr]:
+        """Height above the nearest river point, distance to the river and its half width.
+
+        Points farther than ``corridor_m`` from the river get ``inf`` for all three.
+        """
+        dr, ir = self.river.tree.query(pts, distance_upper_bound=corridor_m, workers=-1)
+        ok = np.isfinite(dr)
+        hand = np.full(len(pts), np.inf)
+        hw = np.full(len(pts), np.inf)
+        hand[ok] = self.elevation(pts[ok]) - self.river_z[ir[ok]]
+        hw[ok] = self.river_hw[ir[ok]]
+        return hand, dr, hw
+
+
+@dataclass
+class _Buildings:
+    """Rectangular footprints: centre, size (along, across the street), rotation, OSM tag."""
+
+    cx: Arr
+    cy: Arr
+    w: Arr
+    d: Arr
+    angle: Arr
+    tag: Arr  # object array of OSM building values
+    residential: Arr  # bool: EMS "11-Residential Buildings"
+
+    @staticmethod
+    def empty() -> _Buildings:
+        z = np.zeros(0)
+        return _Buildings(z, z, z, z, z, np.zeros(0, dtype=object), np.zeros(0, dtype=bool))
+
+    @staticmethod
+    def concat(parts: list[_Buildings]) -> _Buildings:
+        parts = [p for p in parts if len(p.cx)] or [_Buildings.empty()]
+        return _Buildings(*[np.concatenate([getattr(p, f) for p in parts])
+                            for f in ("cx", "cy", "w", "d", "angle", "tag", "residential")])
+
+    def take(self, idx: Arr) -> _Buildings:
+        return _Buildings(self.cx[idx], self.cy[idx], self.w[idx], self.d[idx], self.angle[idx],
+                          self.tag[idx], self.residential[idx])
+
+    def __len__(self) -> int:
+        return len(self.cx)
+
+    def corners(self) -> Arr:
+        """``(N, 4, 2)`` corner coordinates, metres, counter-clockwise."""
+        lx = np.array([-0.5, 0.5, 0.5, -0.5])[None, :] * self.w[:, None]
+        ly = np.array([-0.5, -0.5, 0.5, 0.5])[None, :] * self.d[:, None]
+        c, s = np.cos(self.angle)[:, None], np.sin(self.angle)[:, None]
+        return np.stack([self.cx[:, None] + c * lx - s * ly, self.cy[:, None] + s * lx + c * ly],
+                        axis=2)
+
+    def polygons(self) -> Arr:
+        return shapely.polygons(self.corners())
+
+
+def _building_tags(rng: np.random.Generator, n: int) -> tuple[Arr, Arr]:
+    """OSM ``building`` values of village buildings and whether EMS counts them residential."""
+    values = np.array(["house", "yes", "detached", "residential", "apartments", "commercial",
+                       "retail", "garage", "church"], dtype=object)
+    tag = rng.choice(values, size=n, p=[0.42, 0.32, 0.07, 0.04, 0.05, 0.05, 0.02, 0.025, 0.005])
+    # EMS interpreters call most untagged ("yes") village buildings residential.
+    residential = np.isin(tag, RESIDENTIAL_TAGS) | ((tag == "yes") & (rng.random(n) < 0.85))
+    return tag, residential
+
+
+def _along(rng: np.random.Generator, line: _Line, t0: float, t1: float, road_hw: float,
+           centre_t: float, spread_m: float, density: float) -> _Buildings:
+    """Building lots on both sides of ``line`` between arc lengths ``t0`` and ``t1`` (metres)."""
+    if t1 - t0 < 10:
+        return _Buildings.empty()
+    gaps = rng.uniform(14.0, 27.0, int((t1 - t0) / 14.0) + 2)
+    t = t0 + np.cumsum(gaps)
+    t = t[t < t1]
+    parts = []
+    for side in (-1.0, 1.0):
+        n = len(t)
+        p = density * np.exp(-0.5 * ((t - centre_t) / spread_m) ** 2)
+        keep = rng.random(n) < p
+        big = rng.random(n) < 0.14
+        w = np.where(big, rng.uniform(15.0, 25.0, n), rng.uniform(8.0, 15.0, n))
+        d = np.where(big, rng.uniform(12.0, 22.0, n), rng.uniform(8.0, 13.0, n))
+        setback = rng.uniform(3.0, 10.0, n)
+        xy, tan, nor = line.sample(t)
+        centre = xy + side * nor * (road_hw + setback + d / 2)[:, None]
+        angle = np.arctan2(tan[:, 1], tan[:, 0]) + rng.normal(0.0, 0.04, n)
+        tag, res = _building_tags(rng, n)
+        tag = np.where(big & (tag == "garage"), "yes", tag)
+        parts.append(_Buildings(centre[:, 0], centre[:, 1], w, d, angle, tag, res).take(keep))
+    return _Buildings.concat(parts)
+
+
+@dataclass
+class _Scene:
+    aoi: Polygon
+    aoi_box: tuple[float, float, float, float]
+    region: tuple[float, float, float, float]
+    terrain: _Terrain
+    roads: list[_Road]
+    streams: list[_Line]
+    buildings: _Buildings
+    in_osm: Arr  # bool per building
+    points: Arr  # (P, 2) EMS damage points, metres
+    point_building: Arr  # building index of each point
+    point_grade: Arr  # 1..3
+    point_src: Arr  # EMS or_src_id
+    flood: list[tuple[Polygon, str]]
+    flood_grid: tuple[Arr, Affine]  # class raster (0 dry, 1 flooded area, 2 trace) + transform
+
+
+def _aoi_polygon(rng: np.random.Generator, width: float, height: float) -> Polygon:
+    """A mostly rectangular AOI: edges jittered inward, one or two corners cut off."""
+    x0, y0, x1, y1 = ORIGIN_E, ORIGIN_N, ORIGIN_E + width, ORIGIN_N + height
+    cuts = {int(c): rng.uniform(100.0, min(600.0, 0.3 * min(width, height)), 2)
+            for c in rng.choice(4, size=int(rng.integers(1, 3)), replace=False)}
+    corners = [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]
+    ring: list[tuple[float, float]] = []
+    for k in range(4):
+        (ax, ay), (bx, by) = corners[k], corners[(k + 1) % 4]
+        ex, ey = (bx - ax), (by - ay)
+        length = math.hypot(ex, ey)
+        ux, uy = ex / length, ey / length
+        nx, ny = -uy, ux  # inward normal for a counter-clockwise ring
+        start = cuts[k][1] if k in cuts else 0.0
+        end = length - (cuts[(k + 1) % 4][0] if (k + 1) % 4 in cuts else 0.0)
+        n = max(2, int((end - start) / rng.uniform(250.0, 600.0)) + 1)
+        s = np.linspace(start, end, n)[:-1]
+        inset = rng.uniform(2.0, 60.0, len(s))
+        ring.extend((ax + ux * a + nx * b, ay + uy * a + ny * b) for a, b in zip(s, inset,
+                                                                                   strict=True))
+        if (k + 1) % 4 in cuts:
+            ring.append((ax + ux * end + nx * 2.0, ay + uy * end + ny * 2.0))
+    poly = Polygon(ring)
+    return poly if poly.is_valid else poly.buffer(0)
+
+
+def _valley_axis(rng: np.random.Generator, aoi_box: tuple[float, float, float, float],
+                 region: tuple[float, float, float, float]) -> _Line:
+    """The main valley's centre line: random orientation and meanders, crossing the AOI."""
+    theta = rng.uniform(0.0, np.pi)
+    d = np.array([math.cos(theta), math.sin(theta)])
+    n = np.array([-d[1], d[0]])
+    x0, y0, x1, y1 = aoi_box
+    p0 = np.array([x0 + (x1 - x0) * rng.uniform(0.25, 0.75),
+                   y0 + (y1 - y0) * rng.uniform(0.25, 0.75)])
+    rx0, ry0, rx1, ry1 = region
+    proj = (np.array([[rx0, ry0], [rx1, ry0], [rx1, ry1], [rx0, ry1]]) - p0) @ d
+    s = np.arange(proj.min() - 2500.0, proj.max() + 2500.0, STEP_M)
+    lam = rng.uniform(1800.0, 5500.0, 3)
+    amp = rng.uniform(0.3, 1.0, 3)
+    # Keep the bend radius above ~350 m so offset roads and the river never fold over.
+    scale = min(1.0 / (350.0 * float(np.sum(amp * (2 * np.pi / lam) ** 2))),
+                450.0 / float(np.sum(amp)))
+    amp *= scale * rng.uniform(0.6, 1.0)
+    phase = rng.uniform(0, 2 * np.pi, 3)
+    f = np.sum(amp[:, None] * (np.sin(2 * np.pi * s[None, :] / lam[:, None] + phase[:, None])
+                               - np.sin(phase)[:, None]), axis=0)
+    return _Line(p0[None, :] + s[:, None] * d[None, :] + f[:, None] * n[None, :]).resampled()
+
+
+def _inside(pts: Arr, box_: tuple[float, float, float, float], shrink: float = 0.0) -> Arr:
+    return ((pts[:, 0] > box_[0] + shrink) & (pts[:, 0] < box_[2] - shrink)
+            & (pts[:, 1] > box_[1] + shrink) & (pts[:, 1] < box_[3] - shrink))
+
+
+def _stratified(rng: np.random.Generator, idx: Arr, n: int) -> Arr:
+    """``n`` entries of ``idx`` spread evenly but at random offsets (no fixed positions)."""
+    if n <= 0 or len(idx) == 0:
+        return np.zeros(0, dtype=np.int64)
+    k = ((np.arange(n) + rng.uniform(0.15, 0.85, n)) * len(idx) / n).astype(np.int64)
+    return np.asarray(idx)[np.clip(k, 0, len(idx) - 1)]
+
+
+def _build_scene(config: SyntheticData, seed: int) -> _Scene:
+    streams_rng = [np.random.default_rng(s) for s in np.random.SeedSequence(
+        [int(seed), 0x5E17_A4D2]).spawn(8)]
+    r_geo, r_noise, r_vil, r_farm, r_dmg, r_pts, r_tracks, r_flood = streams_rng
+    width, height = config.width_km * 1000.0, config.height_km * 1000.0
+    aoi_box = (ORIGIN_E, ORIGIN_N, ORIGIN_E + width, ORIGIN_N + height)
+    region = (aoi_box[0] - GEN_MARGIN_M, aoi_box[1] - GEN_MARGIN_M,
+              aoi_box[2] + GEN_MARGIN_M, aoi_box[3] + GEN_MARGIN_M)
+    aoi = _aoi_polygon(r_geo, width, height)
+
+    # Main valley: floor half width, relief and a floor sloping downstream.
+    axis = _valley_axis(r_geo, aoi_box, region)
+    t = axis.t
+    lam_w, lam_r = r_geo.uniform(2500.0, 6000.0), r_geo.uniform(4000.0, 9000.0)
+    wf = 90.0 + 140.0 * (0.5 + 0.5 * np.sin(2 * np.pi * t / lam_w + r_geo.uniform(0, 2 * np.pi)))
+    relief = 185.0 + 55.0 * np.sin(2 * np.pi * t / lam_r + r_geo.uniform(0, 2 * np.pi))
+    centre = np.array([(aoi_box[0] + aoi_box[2]) / 2, (aoi_box[1] + aoi_box[3]) / 2])
+    t_ref = t[int(axis.tree.query(centre)[1])]
+    flow = float(r_geo.choice([-1.0, 1.0]))
+    zf = r_geo.uniform(160.0, 230.0) - flow * r_geo.uniform(0.002, 0.004) * (t - t_ref)
+
+    # River: meanders inside the floor; same vertex indexing as the axis.
+    lam1 = r_geo.uniform(380.0, 800.0)
+    lam2 = lam1 * r_geo.uniform(2.1, 3.3)
+    wave = (0.7 * np.sin(2 * np.pi * t / lam1 + r_geo.uniform(0, 2 * np.pi))
+            + 0.3 * np.sin(2 * np.pi * t / lam2 + r_geo.uniform(0, 2 * np.pi)))
+    offset_r = (0.45 * wf - 15.0) * wave
+    river = _Line(axis.xy + offset_r[:, None] * axis.normal)
+    river_hw = 7.0 + 4.0 * (0.5 + 0.5 * np.sin(2 * np.pi * t / r_geo.uniform(3000.0, 8000.0)
+                                              + r_geo.uniform(0, 2 * np.pi)))
+    river_z = zf - CHANNEL_DEPTH_M
+
+    # Side valleys, evenly spread along the part of the axis inside the generation region.
+    inside = np.flatnonzero(_inside(axis.xy, region, 200.0))
+    in_len = len(inside) * STEP_M
+    n_trib = max(2, int(round(in_len / 1300.0)))
+    tributaries: list[_Tributary] = []
+    sides = r_geo.choice([-1, 1], size=n_trib)
+    if np.all(sides == sides[0]):
+        sides[-1] = -sides[0]
+    for k, ic in enumerate(_stratified(r_geo, inside, n_trib)):
+        side = int(sides[k])
+        out = side * axis.normal[ic]
+        heading = math.atan2(out[1], out[0]) + r_geo.uniform(-0.7, 0.7)
+        length = r_geo.uniform(1200.0, 3200.0)
+        line = _curve(river.xy[ic], heading, length, r_geo, r_geo.uniform(0.1, 0.35),
+                      r_geo.uniform(600.0, 1500.0))
+        slope = r_geo.uniform(0.3, 0.45)
+        floor = r_geo.uniform(15.0, 35.0)
+        tributaries.append(_Tributary(
+            line=line, z0=float(zf[ic] + 1.0),
+            grade=float(np.clip(relief[ic] / length * r_geo.uniform(1.0, 1.2), 0.03, 0.2)),
+            floor_m=floor, side_slope=slope, reach_m=floor + (relief[ic] + 80.0) / slope,
+            side=side))
+    terrain = _Terrain(axis, wf, zf, relief, river, river_hw, river_z, tributaries,
+                       hills=_Waves(r_noise, 24, 400.0, 5000.0, 0.9),
+                       detail=_Waves(r_noise, 16, 60.0, 300.0, 0.5),
+                       terrace=_Waves(r_noise, 6, 400.0, 2000.0, 0.5))
+
+    # Roads: the main road on one side of the floor, clear of the river's meander belt.
+    roads: list[_Road] = []
+    main_side = float(r_geo.choice([-1.0, 1.0]))
+    main = _Line(axis.xy + (main_side * 0.72 * wf)[:, None] * axis.normal)
+    roads.append(_Road("primary", main, {"highway": "primary", "ref": "B 267",
+                                         "name": "Talstraße"}))
+    streams: list[_Line] = []
+    side_roads: list[_Line] = []
+    for k, trib in enumerate(tributaries):
+        ic = int(river.tree.query(trib.line.xy[0])[1])
+        streams.append(trib.line.piece(min(40.0, trib.line.length / 2), 0.85 * trib.line.length))
+        if k >= 2 and r_geo.random() > 0.8:
+            continue
+        off = trib.line.xy + r_geo.choice([-1.0, 1.0]) * (trib.floor_m * 0.4 + 10.0) \
+            * trib.line.normal
+        start = np.searchsorted(trib.line.t, 60.0)
+        last_dir = trib.line.tangent[-1]
+        tail = off[-1] + np.outer(np.arange(1, 81) * STEP_M, last_dir)
+        xy = np.concatenate([main.xy[ic:ic + 1], off[start:], tail])
+        road = _Line(xy).resampled()
+        side_roads.append(road)
+        roads.append(_Road("secondary", road, {"highway": "secondary", "ref": f"L {80 + k}"}))
+
+    # Villages: most on the main road in the valley floor, the rest up the side-valley roads.
+    n_vil = config.n_villages
+    aoi_idx = np.flatnonzero(_inside(main.xy, aoi_box, 150.0))
+    capacity = max(1, int(len(aoi_idx) * STEP_M / 650.0))
+    n_main = min(n_vil, capacity, max(1, int(round(0.8 * n_vil)))) if n_vil else 0
+    parts: list[_Buildings] = []
+    river_tree = river.tree
+    for ic in _stratified(r_vil, aoi_idx, n_main):
+        tc = float(main.t[ic])
+        half = r_vil.uniform(175.0, 450.0)
+        parts.append(_along(r_vil, main, tc - half, tc + half, ROAD_HALF_WIDTH_M["primary"],
+                            tc, half / 1.3, 0.92))
+        n_streets = max(1, int(round(2 * half / 140.0)))
+        for ts in tc - half + 25 + (np.arange(n_streets) + r_vil.uniform(0.1, 0.9, n_streets)) \
+                * (2 * half - 50) / n_streets:
+            p, _, nor = main.sample(np.array([ts]))
+            side = float(r_vil.choice([-1.0, 1.0]))
+            out = side * nor[0]
+            street = _curve(p[0], math.atan2(out[1], out[0]) + r_vil.uniform(-0.35, 0.35),
+                            r_vil.uniform(80.0, 280.0), r_vil, r_vil.uniform(0.0, 0.3), 400.0)
+            dr, ir = river_tree.query(street.xy)
+            bad = np.flatnonzero((dr < river_hw[ir] + 22.0) | ~_inside(street.xy, region))
+            end = int(bad[0]) if len(bad) else len(street.xy)
+            if end * STEP_M < 45.0:
+                continue
+            street = _Line(street.xy[:end])
+            roads.append(_Road("residential", street, {"highway": "residential"}))
+            parts.append(_along(r_vil, street, 10.0, street.length - 4.0,
+                                ROAD_HALF_WIDTH_M["residential"], street.length / 2,
+                                1e9, 0.85))
+    for _ in range(n_vil - n_main):
+        if not side_roads:
+            break
+        road = side_roads[int(r_vil.integers(len(side_roads)))]
+        if road.length < 400.0:
+            continue
+        tc = r_vil.uniform(250.0, max(300.0, 0.75 * road.length))
+        half = r_vil.uniform(120.0, 300.0)
+        parts.append(_along(r_vil, road, tc - half, tc + half, ROAD_HALF_WIDTH_M["secondary"],
+                            tc, half / 1.3, 0.85))
+        p, _, nor = road.sample(np.array([tc]))
+        out = float(r_vil.choice([-1.0, 1.0])) * nor[0]
+        street = _curve(p[0], math.atan2(out[1], out[0]) + r_vil.uniform(-0.3, 0.3),
+                        r_vil.uniform(80.0, 200.0), r_vil, 0.2, 400.0)
+        roads.append(_Road("residential", street, {"highway": "residential"}))
+        parts.append(_along(r_vil, street, 10.0, street.length - 4.0,
+                            ROAD_HALF_WIDTH_M["residential"], street.length / 2, 1e9, 0.8))
+    village = _Buildings.concat(parts)
+
+    # Farms: scattered, away from river, roads and villages; a track to the nearest road.
+    road_xy = np.concatenate([r.line.xy for r in roads])
+    road_tree = cKDTree(road_xy)
+    farms = _farms(r_farm, config.n_farms, aoi_box, river, road_tree, road_xy, village, roads)
+
+    # Forest tracks on the plateau.
+    n_tracks = max(1, int(round(config.width_km * config.height_km / 6.0)))
+    cand = np.stack([r_tracks.uniform(region[0], region[2], 8 * n_tracks),
+                     r_tracks.uniform(region[1], region[3], 8 * n_tracks)], axis=1)
+    dv, iv = axis.tree.query(cand)
+    cand = cand[dv > wf[iv] + 400.0][:n_tracks]
+    for p in cand:
+        track = _curve(p, r_tracks.uniform(0, 2 * np.pi), r_tracks.uniform(900.0, 2800.0),
+                       r_tracks, r_tracks.uniform(0.2, 0.6), r_tracks.uniform(500.0, 1500.0))
+        roads.append(_Road("track", track, {"highway": "track", "tracktype": "grade3"}))
+
+    buildings = _filter_buildings(_Buildings.concat([village, farms]), roads, river, river_hw,
+                                  streams, region)
+
+    # Flood extent from HAND, connected to the river, split into standing water and traces.
+    fh = config.flood_height_m
+    corridor = float(np.max(wf)) + 300.0 + SLOPE_LENGTH_M * (
+        -math.log(1.0 - min(fh + 3.0, 0.9 * float(np.min(relief))) / float(np.min(relief)))
+    ) ** (1 / 1.3)
+    classes, transform, hand_grid = _flood_grid(terrain, aoi_box, fh, corridor, r_flood)
+    flood = _flood_polygons(classes, transform, aoi)
+
+    # Damage from flood depth at the building and distance to the river bank.
+    n_b = len(buildings)
+    col = np.floor((buildings.cx - aoi_box[0]) / FLOOD_RES_M).astype(np.int64)
+    row = np.floor((aoi_box[3] - buildings.cy) / FLOOD_RES_M).astype(np.int64)
+    on_grid = (col >= 0) & (col < classes.shape[1]) & (row >= 0) & (row < classes.shape[0])
+    wet = np.zeros(n_b, dtype=bool)
+    hand_b = np.full(n_b, np.inf)
+    wet[on_grid] = classes[row[on_grid], col[on_grid]] > 0
+    hand_b[on_grid] = hand_grid[row[on_grid], col[on_grid]]
+    dr, ir = river.tree.query(np.stack([buildings.cx, buildings.cy], axis=1))
+    bank = np.maximum(dr - river_hw[ir], 0.0)
+    depth = np.where(wet, np.clip(fh - hand_b, 0.0, None), 0.0)
+    score = (0.55 * np.clip(depth / fh, 0.0, 1.5) + 0.45 * np.exp(-bank / 70.0)
+             + r_dmg.normal(0.0, 0.12, n_b))
+    grade = np.where(score > 0.85, 3, np.where(score > 0.62, 2, 1))
+    near = ~wet & (hand_b < fh + 1.5)
+    p_point = np.where(wet, 0.93, np.where(near, 0.2, 0.002))
+    grade = np.where(wet, grade, np.where(r_dmg.random(n_b) < 0.1, 2, 1))
+    centre_in = shapely.contains_xy(aoi, buildings.cx, buildings.cy)
+    has_point = (r_dmg.random(n_b) < p_point) & centre_in
+
+    # EMS points: mostly inside the footprint, some a few metres outside, some buildings
+    # missing from OSM (the fusion then falls back to a fixed square).
+    bi = np.flatnonzero(has_point)
+    m = len(bi)
+    outside = r_pts.random(m) < 0.05
+    lx = r_pts.uniform(-0.35, 0.35, m) * buildings.w[bi]
+    ly = r_pts.uniform(-0.35, 0.35, m) * buildings.d[bi]
+    side = r_pts.choice([-1.0, 1.0], m)
+    across = r_pts.random(m) < 0.5
+    gap = r_pts.uniform(1.0, 7.0, m)
+    lx = np.where(outside & ~across, side * (buildings.w[bi] / 2 + gap), lx)
+    ly = np.where(outside & across, side * (buildings.d[bi] / 2 + gap), ly)
+    c, s = np.cos(buildings.angle[bi]), np.sin(buildings.angle[bi])
+    pts = np.stack([buildings.cx[bi] + c * lx - s * ly, buildings.cy[bi] + s * lx + c * ly], 1)
+    keep = shapely.contains_xy(aoi, pts[:, 0], pts[:, 1])
+    bi, pts = bi[keep], pts[keep]
+    in_osm = np.ones(n_b, dtype=bool)
+    in_osm[bi[r_pts.random(len(bi)) < 0.03]] = False
+    src = np.where(r_pts.random(len(bi)) < 0.07, 4, 994)
+    return _Scene(aoi=aoi, aoi_box=aoi_box, region=region, terrain=terrain, roads=roads,
+                  streams=streams, buildings=buildings, in_osm=in_osm, points=pts,
+                  point_building=bi, point_grade=grade[bi], point_src=src, flood=flood,
+                  flood_grid=(classes, transform))
+
+
+def _farms(rng: np.random.Generator, n_farms: int, aoi_box: tuple[float, float, float, float],
+           river: _Line, road_tree: cKDTree, road_xy: Arr, village: _Buildings,
+           roads: list[_Road]) -> _Buildings:
+    """Farmsteads of 2–5 buildings around a yard, each linked to the nearest road by a track."""
+    if n_farms == 0:
+        return _Buildings.empty()
+    cand = np.stack([rng.uniform(aoi_box[0] + 60, aoi_box[2] - 60, 30 * n_farms + 50),
+                     rng.uniform(aoi_box[1] + 60, aoi_box[3] - 60, 30 * n_farms + 50)], axis=1)
+    d_river, _ = river.tree.query(cand)
+    d_road, i_road = road_tree.query(cand)
+    ok = (d_river > 90.0) & (d_road > 60.0)
+    if len(village):
+        d_vil, _ = cKDTree(np.stack([village.cx, village.cy], 1)).query(cand)
+        ok &= d_vil > 130.0
+    chosen: list[int] = []
+    for k in np.flatnonzero(ok):
+        if all(math.dist(cand[k], cand[j]) > 250.0 for j in chosen):
+            chosen.append(int(k))
+            if len(chosen) == n_farms:
+                break
+    slots = np.array([[-25.0, 25.0], [-25.0, -25.0], [6.0, 28.0], [6.0, -28.0], [-52.0, 0.0],
+                      [-25.0, 0.0]])
+    parts = []
+    for k in chosen:
+        yard, target = cand[k], road_xy[i_road[k]]
+        u = (target - yard) / max(float(np.hypot(*(target - yard))), 1e-9)
+        base = math.atan2(u[1], u[0])
+        n = int(rng.integers(2, 6))
+        pick = rng.permutation(len(slots))[:n]
+        kind = np.array(["farm"] + list(rng.choice(["barn", "farm_auxiliary", "shed", "yes"],
+                                                   size=n - 1, p=[0.4, 0.25, 0.2, 0.15])),
+                        dtype=object)
+        big = np.isin(kind, ["barn", "farm_auxiliary"])
+        w = np.where(big, rng.uniform(14.0, 25.0, n), rng.uniform(8.0, 15.0, n))
+        d = np.where(big, rng.uniform(10.0, 18.0, n), rng.uniform(8.0, 12.0, n))
+        c, s = math.cos(base), math.sin(base)
+        off = slots[pick]
+        cx = yard[0] + c * off[:, 0] - s * off[:, 1]
+        cy = yard[1] + s * off[:, 0] + c * off[:, 1]
+        angle = base + rng.choice([0.0, np.pi / 2], n) + rng.normal(0.0, 0.05, n)
+        parts.append(_Buildings(cx, cy, w, d, angle, kind, kind == "farm"))
+        length = float(np.hypot(*(target - yard)))
+        track = _Line(yard[None, :] + np.outer(np.linspace(0.0, 1.0, max(2, int(length / STEP_M)
+                                                                           + 1)), target - yard))
+        roads.append(_Road("track", track, {"highway": "track", "tracktype": "grade2"}))
+    return _Buildings.concat(parts)
+
+
+def _chunks(line: _Line, n: int = 60) -> Iterator[Arr]:
+    for a in range(0, len(line.xy) - 1, n - 1):
+        yield line.xy[a:a + n]
+
+
+def _filter_buildings(b: _Buildings, roads: list[_Road], river: _Line, river_hw: Arr,
+                      streams: list[_Line], region: tuple[float, float, float, float]
+                      ) -> _Buildings:
+    """Drop buildings on roads, in the river or streams, outside the region, or overlapping."""
+    if len(b) == 0:
+        return b
+    keep = _inside(np.stack([b.cx, b.cy], 1), region, 30.0)
+    obstacles: list[Any] = []
+    for road in roads:
+        hw = ROAD_HALF_WIDTH_M[road.kind] + 1.0
+        obstacles += [LineString(c).buffer(hw, quad_segs=2) for c in _chunks(road.line)]
+    for a in range(0, len(river.xy) - 1, 59):
+        chunk = river.xy[a:a + 60]
+        obstacles.append(LineString(chunk).buffer(float(np.max(river_hw[a:a + 60])) + 5.0,
+                                                  quad_segs=2))
+    for stream in streams:
+        obstacles += [LineString(c).buffer(4.0, quad_segs=2) for c in _chunks(stream)]
+    polys = b.polygons()
+    hit = shapely.STRtree(obstacles).query(polys, predicate="intersects")[0]
+    keep[hit] = False
+    idx = np.flatnonzero(keep)
+    b = b.take(idx)
+    polys = polys[idx]
+    pairs = shapely.STRtree(polys).query(polys, predicate="dwithin", distance=1.5)
+    pairs = pairs[:, pairs[0] < pairs[1]]
+    alive = np.ones(len(b), dtype=bool)
+    # Earlier buildings (village lots on the main road) win over later ones; pairs are visited
+    # in order of their first index, whose fate is settled by then.
+    for i, j in pairs[:, np.lexsort((pairs[1], pairs[0]))].T:
+        if alive[i]:
+            alive[j] = False
+    return b.take(np.flatnonzero(alive))
+
+
+def _flood_grid(terrain: _Terrain, aoi_box: tuple[float, float, float, float], fh: float,
+                corridor: float, rng: np.random.Generator) -> tuple[Arr, Affine, Arr]:
+    """Flood classes on a ``FLOOD_RES_M`` grid over the AOI box (row 0 north).
+
+    Returns:
+        ``(H, W)`` uint8 classes (0 dry, 1 flooded area, 2 flood trace), the grid's affine
+        transform (EPSG:25832) and the ``(H, W)`` HAND in metres (``inf`` far from the river).
+    """
+    x0, y0, x1, y1 = aoi_box
+    nx = int(math.ceil((x1 - x0) / FLOOD_RES_M))
+    ny = int(math.ceil((y1 - y0) / FLOOD_RES_M))
+    xs = x0 + (np.arange(nx) + 0.5) * FLOOD_RES_M
+    ys = y1 - (np.arange(ny) + 0.5) * FLOOD_RES_M
+    gx, gy = np.meshgrid(xs, ys)
+    pts = np.stack([gx.ravel(), gy.ravel()], axis=1)
+    hand, dr, hw = terrain.hand(pts, corridor)
+    hand = hand.reshape(ny, nx)
+    channel = (dr < hw).reshape(ny, nx)
+    wet = hand < fh
+    labels, _ = ndimage.label(wet)
+    seeds = np.unique(labels[channel & wet])
+    connected = np.isin(labels, seeds[seeds > 0])
+    event = connected & ~channel
+    # Standing water stays in low patches; elsewhere the receded flood left traces.
+    patches = _Waves(rng, 8, 150.0, 600.0, 0.3)(pts).reshape(ny, nx)
+    standing = event & (hand < 0.55 * fh) & (patches > 0.35)
+    classes = np.where(standing, 1, np.where(event, 2, 0)).astype(np.uint8)
+    transform = Affine(FLOOD_RES_M, 0.0, x0, 0.0, -FLOOD_RES_M, y1)
+    return classes, transform, hand
+
+
+def _flood_polygons(classes: Arr, transform: Affine, aoi: Polygon) -> list[tuple[Polygon, str]]:
+    out: list[tuple[Polygon, str]] = []
+    names = {1: "Flooded area", 2: "Flood trace"}
+    for geom, value in shapes(classes, mask=classes > 0, connectivity=4, transform=transform):
+        poly = as_shape(geom).simplify(4.0, preserve_topology=True)
+        if not poly.is_valid:
+            poly = shapely.make_valid(poly)
+        for part in _polygon_parts(poly.intersection(aoi)):
+            if part.area >= 400.0:
+                out.append((part, names[int(value)]))
+    return out
+
+
+def _polygon_parts(geom: Any) -> list[Polygon]:
+    if isinstance(geom, Polygon):
+        return [] if geom.is_empty else [geom]
+    if hasattr(geom, "geoms"):
+        return [p for g in geom.geoms for p in _polygon_parts(g)]
+    return []
+
+
+def _line_parts(geom: Any) -> list[LineString]:
+    if isinstance(geom, LineString):
+        return [] if geom.is_empty else [geom]
+    if hasattr(geom, "geoms"):
+        return [p for g in geom.geoms for p in _line_parts(g)]
+    return []
+
+
+# --------------------------------------------------------------------------------------------
+# Writers
+
+
+def _to_lonlat() -> Transformer:
+    return Transformer.from_crs(UTM_CRS, "EPSG:4326", always_xy=True)
+
+
+def _atomic_write(path: Path, write: Callable[[Path], None]) -> None:
+    """Write via ``write(tmp)`` to a temporary name next to ``path``, then rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def _num(v: float) -> str:
+    return repr(round(float(v), 9))
+
+
+def _ring_json(lonlat: Arr) -> str:
+    return "[ " + ", ".join(f"[ {_num(x)}, {_num(y)} ]" for x, y in lonlat) + " ]"
+
+
+def _geometry_json(geom: Any, tr: Transformer) -> str:
+    """GeoJSON of a shapely Point/LineString/Polygon in metres, written in lon/lat."""
+
+    def ll(coords: Any) -> Arr:
+        xy = np.asarray(coords, dtype=np.float64)[:, :2]
+        lon, lat = tr.transform(xy[:, 0], xy[:, 1])
+        return np.stack([lon, lat], axis=1)
+
+    if isinstance(geom, Point):
+        (x, y), = ll(geom.coords)
+        return f'{{ "type": "Point", "coordinates": [ {_num(x)}, {_num(y)} ] }}'
+    if isinstance(geom, LineString):
+        return f'{{ "type": "LineString", "coordinates": {_ring_json(ll(geom.coords))} }}'
+    if isinstance(geom, Polygon):
+        geom = shapely.orient_polygons(geom)
+        rings = [geom.exterior, *geom.interiors]
+        body = ", ".join(_ring_json(ll(r.coords)) for r in rings)
+        return f'{{ "type": "Polygon", "coordinates": [ {body} ] }}'
+    raise TypeError(f"unsupported geometry {geom.geom_type}")
+
+
+def _write_geojson(path: Path, features: Iterable[tuple[dict[str, Any], Any]],
+                   tr: Transformer) -> None:
+    """Write a FeatureCollection in the layout GDAL gives the real EMS files (CRS84)."""
+    lines = []
+    for props, geom in features:
+        body = json.dumps(props, ensure_ascii=False, separators=(", ", ": "))
+        lines.append(f'{{ "type": "Feature", "properties": {{ {body[1:-1]} }}, '
+                     f'"geometry": {_geometry_json(geom, tr)} }}')
+    text = ("{\n"
+            '"type": "FeatureCollection",\n'
+            f'"name": "{path.stem}",\n'
+            '"crs": { "type": "name", "properties": { "name": '
+            '"urn:ogc:def:crs:OGC:1.3:CRS84" } },\n'
+            '"features": [\n' + ",\n".join(lines) + "\n]\n}\n")
+    _atomic_write(path, lambda p: p.write_text(text, encoding="utf-8"))
+
+
+def _segments(line: LineString, length_m: float = 250.0) -> list[LineString]:
+    """Split a line into pieces of about ``length_m`` metres (EMS maps roads in segments)."""
+    xy = np.asarray(line.coords)
+    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+    n = max(1, int(round(cum[-1] / length_m)))
+    cuts = np.searchsorted(cum, np.linspace(0.0, cum[-1], n + 1)[1:-1])
+    bounds = [0, *[int(c) for c in cuts], len(xy) - 1]
+    out = []
+    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        if b > a:
+            out.append(LineString(xy[a:b + 1]).simplify(0.5))
+    return out
+
+
+def _write_ems(scene: _Scene, ems_dir: Path, rng: np.random.Generator, tr: Transformer) -> None:
+    def name(layer: str) -> Path:
+        return ems_dir / f"{EMS_PRODUCT}_{layer}_r1_v1.json"
+
+    _write_geojson(name("areaOfInterestA"), [({
+        "emsr_id": "SYNTH001", "glide_no": "Not Applicable", "area_id": "01",
+        "locality": "Synthetic Ahr valley", "map_type": "Grading"}, scene.aoi)], tr)
+
+    b = scene.buildings
+    points = []
+    for k, (x, y) in enumerate(scene.points):
+        i = int(scene.point_building[k])
+        points.append(({
+            "obj_type": ("11-Residential Buildings" if b.residential[i]
+                         else "12-Non-residential Buildings"),
+            "name": "Unknown", "info": "997-Not Applicable",
+            "damage_gra": GRADES[int(scene.point_grade[k]) - 1],
+            "det_method": "Photo-interpretation", "notation": "Building point",
+            "or_src_id": int(scene.point_src[k]), "dmg_src_id": 4,
+            "cd_value": "Not Applicable"}, Point(x, y)))
+    _write_geojson(name("builtUpP"), points, tr)
+
+    _write_geojson(name("observedEventA"), [({
+        "event_type": "5-Flood", "obj_desc": "Riverine flood",
+        "det_method": "Photo-interpretation", "notation": notation, "dmg_src_id": 4,
+        "area": round(poly.area / 1e4, 12)}, poly) for poly, notation in scene.flood], tr)
+
+    classes, transform = scene.flood_grid
+    inv = ~transform
+    roads = []
+    for road in scene.roads:
+        for part in _line_parts(LineString(road.line.xy).intersection(scene.aoi)):
+            for seg in _segments(part):
+                mx, my = seg.interpolate(0.5, normalized=True).coords[0]
+                col, row = (int(math.floor(v)) for v in inv * (mx, my))
+                wet = (0 <= row < classes.shape[0] and 0 <= col < classes.shape[1]
+                       and classes[row, col] > 0)
+                grade = (str(rng.choice(GRADES, p=[0.4, 0.45, 0.15])) if wet
+                         else "No visible damage")
+                roads.append(({
+                    "obj_type": "211-Highways, Streets and Roads",
+                    "name": road.tags.get("name", "Unknown"), "info": ROAD_INFO[road.kind],
+                    "damage_gra": grade, "det_method": "Photo-interpretation",
+                    "notation": "Not Applicable", "or_src_id": 994, "dmg_src_id": 4,
+                    "cd_value": "Not Applicable"}, seg))
+    _write_geojson(name("transportationL"), roads, tr)
+
+    river = _river_polygon(scene.terrain)
+    water = [({"obj_type": "BH140-River", "name": "Unknown", "notation": "Not Applicable",
+               "or_src_id": 994, "cd_value": "Not Applicable"}, part.simplify(0.5))
+             for part in _polygon_parts(river.intersection(scene.aoi))]
+    _write_geojson(name("hydrographyA"), water, tr)
+
+
+def _river_polygon(terrain: _Terrain, a: int = 0, b: int | None = None) -> Polygon:
+    """The river channel between vertices ``a`` and ``b`` as a polygon (banks at half width)."""
+    river = terrain.river
+    sl = slice(a, b)
+    xy, nor, hw = river.xy[sl], river.normal[sl], terrain.river_hw[sl]
+    left = xy + nor * hw[:, None]
+    right = xy - nor * hw[:, None]
+    poly = Polygon(np.concatenate([left, right[::-1], left[:1]]))
+    return poly if poly.is_valid else shapely.make_valid(poly)
+
+
+class _OsmWriter:
+    """Collects nodes and ways and writes OSM XML 0.6 (nodes first, ids ascending)."""
+
+    def __init__(self, tr: Transformer) -> None:
+        self.tr = tr
+        self.node_lines: list[str] = []
+        self.way_lines: list[str] = []
+        self.next_node = 1
+        self.next_way = 1
+
+    def way(self, xy: Arr, tags: dict[str, str], closed: bool = False) -> None:
+        """Add a way through ``(N, 2)`` metre coordinates (``closed``: repeat the first node)."""
+        if closed and np.allclose(xy[0], xy[-1]):
+            xy = xy[:-1]
+        lon, lat = self.tr.transform(xy[:, 0], xy[:, 1])
+        ids = range(self.next_node, self.next_node + len(xy))
+        self.next_node += len(xy)
+        self.node_lines += [f'  <node id="{i}" visible="true" version="1" lat="{la:.7f}" '
+                            f'lon="{lo:.7f}"/>' for i, la, lo in zip(ids, lat, lon, strict=True)]
+        refs = list(ids) + ([ids[0]] if closed else [])
+        self.way_lines.append(f'  <way id="{self.next_way}" visible="true" version="1">')
+        self.way_lines += [f'    <nd ref="{r}"/>' for r in refs]
+        self.way_lines += [f'    <tag k="{k}" v="{_xml_escape(v)}"/>' for k, v in sorted(
+            tags.items())]
+        self.way_lines.append("  </way>")
+        self.next_way += 1
+
+    def text(self, bounds: tuple[float, float, float, float]) -> str:
+        minlon, minlat, maxlon, maxlat = bounds
+        head = ['<?xml version="1.0" encoding="UTF-8"?>',
+                '<osm version="0.6" generator="floodrl synthetic" '
+                'copyright="synthetic data, no OpenStreetMap content">',
+                f'  <bounds minlat="{minlat:.7f}" minlon="{minlon:.7f}" maxlat="{maxlat:.7f}" '
+                f'maxlon="{maxlon:.7f}"/>']
+        return "\n".join(head + self.node_lines + self.way_lines + ["</osm>", ""])
+
+
+def _xml_escape(v: str) -> str:
+    return (v.replace("&", "&amp;").replace('"', "&quot;").replace("<", "&lt;")
+            .replace(">", "&gt;"))
+
+
+def _lonlat_bounds(tr: Transformer, bbox: tuple[float, float, float, float]
+                   ) -> tuple[float, float, float, float]:
+    """Lon/lat bounds of a metre box (edges densified, as a UTM box maps to a curved quad)."""
+    x0, y0, x1, y1 = bbox
+    s = np.linspace(0.0, 1.0, 21)
+    xs = np.concatenate([x0 + (x1 - x0) * s, np.full(21, x1), x0 + (x1 - x0) * s, np.full(21, x0)])
+    ys = np.concatenate([np.full(21, y0), y0 + (y1 - y0) * s, np.full(21, y1), y0 + (y1 - y0) * s])
+    lon, lat = tr.transform(xs, ys)
+    return float(np.min(lon)), float(np.min(lat)), float(np.max(lon)), float(np.max(lat))
+
+
+def _write_osm(scene: _Scene, path: Path, tr: Transformer) -> None:
+    x0, y0, x1, y1 = scene.aoi_box
+    obox = (x0 - OSM_MARGIN_M, y0 - OSM_MARGIN_M, x1 + OSM_MARGIN_M, y1 + OSM_MARGIN_M)
+    clip = box(*obox)
+    w = _OsmWriter(tr)
+    b = scene.buildings
+    corners = b.corners()
+    inside = _inside(np.stack([b.cx, b.cy], 1), obox) & scene.in_osm
+    for i in np.flatnonzero(inside):
+        tags = {"building": str(b.tag[i])}
+        if b.tag[i] in ("house", "detached", "apartments", "residential"):
+            tags["building:levels"] = "3" if b.tag[i] == "apartments" else "2"
+        w.way(corners[i], tags, closed=True)
+    for road in scene.roads:
+        for part in _line_parts(LineString(road.line.xy).intersection(clip)):
+            xy = np.asarray(part.simplify(0.5).coords)
+            for a in range(0, len(xy) - 1, 999):
+                w.way(xy[a:a + 1000], road.tags)
+    terrain = scene.terrain
+    river_line = LineString(terrain.river.xy).intersection(clip)
+    for part in _line_parts(river_line):
+        xy = np.asarray(part.simplify(0.5).coords)
+        for a in range(0, len(xy) - 1, 999):
+            w.way(xy[a:a + 1000], {"waterway": "river", "name": "Synthetische Ahr"})
+    # The channel as riverbank areas of about 1 km each, as mappers split long rivers.
+    n = len(terrain.river.xy)
+    for a in range(0, n - 1, 200):
+        poly = _river_polygon(terrain, a, min(a + 201, n))
+        for part in _polygon_parts(poly.intersection(clip)):
+            ring = np.asarray(shapely.orient_polygons(part.simplify(0.5)).exterior.coords)
+            if len(ring) >= 4:
+                w.way(ring, {"natural": "water", "water": "river"}, closed=True)
+    for stream in scene.streams:
+        for part in _line_parts(LineString(stream.xy).intersection(clip)):
+            w.way(np.asarray(part.simplify(0.5).coords), {"waterway": "stream"})
+    text = w.text(_lonlat_bounds(tr, obox))
+    _atomic_write(path, lambda p: p.write_text(text, encoding="utf-8"))
+
+
+def _write_dem(scene: _Scene, path: Path, tr: Transformer) -> None:
+    x0, y0, x1, y1 = scene.aoi_box
+    lon0, lat0, lon1, lat1 = _lonlat_bounds(tr, (x0 - DEM_MARGIN_M, y0 - DEM_MARGIN_M,
+                                                 x1 + DEM_MARGIN_M, y1 + DEM_MARGIN_M))
+    # Snap to the global arc-second grid, like the Copernicus tiles.
+    west = math.floor(lon0 / DEM_DLON) * DEM_DLON
+    north = math.ceil(lat1 / DEM_DLAT) * DEM_DLAT
+    width = int(math.ceil((lon1 - west) / DEM_DLON))
+    height = int(math.ceil((north - lat0) / DEM_DLAT))
+    lon = west + (np.arange(width) + 0.5) * DEM_DLON
+    lat = north - (np.arange(height) + 0.5) * DEM_DLAT
+    glon, glat = np.meshgrid(lon, lat)
+    to_utm = Transformer.from_crs("EPSG:4326", UTM_CRS, always_xy=True)
+    ex, ny = to_utm.transform(glon.ravel(), glat.ravel())
+    z = scene.terrain.elevation(np.stack([ex, ny], axis=1)).reshape(height, width)
+    z = np.round(z, 2).astype(np.float32)
+    transform = Affine(DEM_DLON, 0.0, west, 0.0, -DEM_DLAT, north)
+
+    def write(tmp: Path) -> None:
+        with rasterio.open(tmp, "w", driver="GTiff", width=width, height=height, count=1,
+                           dtype="float32", crs="EPSG:4326", transform=transform,
+                           nodata=DEM_NODATA, compress="deflate", predictor=3, tiled=True,
+                           blockxsize=256, blockysize=256) as dst:
+            dst.write(z, 1)
+            dst.set_band_description(1, "elevation (m), synthetic")
+            dst.update_tags(1, units="metre")
+
+    _atomic_write(path, write)
+
+
+# --------------------------------------------------------------------------------------------
+# Public entry point
+
+
+def _validate(config: SyntheticData, seed: int) -> None:
+    if not isinstance(config, SyntheticData):
+        raise ValueError(f"data.synthetic: expected SyntheticData, got {type(config).__name__}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"data.seed: must be a non-negative integer, got {seed!r}")
+    if not (config.width_km >= 1 and config.height_km >= 1):
+        raise ValueError("data.synthetic.width_km/height_km: must be at least 1 km")
+    area = config.width_km * config.height_km
+    if area > MAX_AREA_KM2:
+        raise ValueError(f"data.synthetic.width_km/height_km: AOI of {area:g} km² exceeds "
+                         f"{MAX_AREA_KM2:g} km²")
+    if max(config.width_km, config.height_km) / min(config.width_km, config.height_km) > 20:
+        raise ValueError("data.synthetic.width_km/height_km: aspect ratio above 20")
+    if config.n_villages > 10 * area or config.n_farms > 50 * area:
+        raise ValueError(f"data.synthetic.n_villages/n_farms: too many for a {area:g} km² AOI "
+                         "(at most 10 villages and 50 farms per km²)")
+    if not 0 < config.flood_height_m <= 50:
+        raise ValueError("data.synthetic.flood_height_m: must be in (0, 50] metres")
+
+
+def write_synthetic_scenario(out_dir: Path, config: SyntheticData, seed: int) -> SyntheticPaths:
+    """Generate the synthetic valley and write it in the raw formats of the real sources.
+
+    Same ``seed`` and ``config`` give byte-identical files. Each file is written to a
+    temporary name and renamed, so a crash leaves no half-written file.
+
+    Args:
+        out_dir: Folder to write into (created if missing); gets ``ems/``, ``osm/``, ``dem/``.
+        config: AOI size (km), village and farm counts and the flood level (metres above the
+            river channel).
+        seed: Non-negative integer seed.
+
+    Returns:
+        The paths of the EMS folder, the OSM XML file and the DEM GeoTIFF.
+
+    Raises:
+        ValueError: On an invalid config or seed (the message names the parameter).
+    """
+    _validate(config, seed)
+    out_dir = Path(out_dir)
+    scene = _build_scene(config, int(seed))
+    tr = _to_lonlat()
+    paths = SyntheticPaths(ems_dir=out_dir / "ems", osm=out_dir / "osm" / "synthetic.osm",
+                           dem=out_dir / "dem" / "synthetic_dem.tif")
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xE35]))
+    _write_ems(scene, paths.ems_dir, rng, tr)
+    _write_osm(scene, paths.osm, tr)
+    _write_dem(scene, paths.dem, tr)
+    return paths
+

@@ -1,0 +1,318 @@
+"""Tile sets: stratified split, Zarr v3 stores (one per split) and the GeoPackage tile index.
+
+A split store holds one array per layer with dims ``(tile, y, x)``, one chunk per tile and
+Zarr v3 sharding (many tiles per file), so a split is a few dozen files rather than thousands.
+Georeferencing follows the CF / rioxarray conventions: a ``spatial_ref`` variable with
+``crs_wkt`` and every layer's ``grid_mapping`` pointing at it; the per-tile pixel-centre
+coordinates ``easting(tile, x)`` and ``northing(tile, y)`` and the GDAL geotransform
+``geotransform(tile, coef)`` locate each tile.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+
+import geopandas as gpd
+import numpy as np
+import pandas as pd
+import pyproj
+import shapely
+import xarray as xr
+from numpy.typing import NDArray
+
+from floodrl.config import SplitCounts
+from floodrl.tile import LAYERS, Tile
+
+SPLITS = ("train", "val", "test")
+CLASSES = ("important", "empty", "other")
+SHARD_TILES = 32
+# Per-tile statistics carried into the stores as coordinates; the tile index has all of them.
+ZARR_TILE_COLUMNS = ("class", "split", "aoi_fraction", "dem_coverage", "damage_px", "flood_px")
+LAYER_ATTRS: dict[str, dict[str, object]] = {
+    "dem": {
+        "long_name": "terrain height normalised over the AOI",
+        "units": "1/255",
+        "valid_range": [0, 255],
+    },
+    "dem_m": {"long_name": "terrain height", "units": "m"},
+    "infra": {
+        "long_name": "infrastructure intensity band",
+        "units": "1/255",
+        "flag_values": [0, 84, 168, 255],
+        "flag_meanings": "background building road water",
+    },
+    "flood": {
+        "long_name": "EMS flood extent",
+        "flag_values": [0, 1],
+        "flag_meanings": "dry flooded",
+    },
+    "damage": {
+        "long_name": "building damage grade",
+        "flag_values": [0, 1, 2, 3],
+        "flag_meanings": "none possibly_damaged damaged destroyed",
+    },
+    "aoi": {
+        "long_name": "inside the EMS area of interest",
+        "flag_values": [0, 1],
+        "flag_meanings": "outside inside",
+    },
+}
+
+
+class TileSetError(ValueError):
+    """A tile set cannot be split, written or read as asked."""
+
+
+@dataclass
+class TileSet:
+    """Tiles of one AOI in memory.
+
+    Attributes:
+        layers: Layer name → ``(n, H, W)`` arrays (uint8; ``dem_m`` float32 metres).
+        table: One row per tile: ``tile_id``, ``x_west``, ``y_north``, ``class``, ``split`` and
+            the per-tile statistics; aligned with the first axis of ``layers``.
+        crs: Projected CRS.
+        resolution_m: Pixel size in metres.
+    """
+
+    layers: dict[str, NDArray[np.generic]]
+    table: pd.DataFrame
+    crs: str
+    resolution_m: float
+
+    def subset(self, mask: NDArray[np.bool_]) -> TileSet:
+        """The tiles where ``mask`` is True."""
+        return TileSet(
+            layers={name: array[mask] for name, array in self.layers.items()},
+            table=self.table[mask].reset_index(drop=True),
+            crs=self.crs,
+            resolution_m=self.resolution_m,
+        )
+
+
+def classify_tiles(damage_px: NDArray[np.int64], important_min_damage_px: int) -> NDArray[np.str_]:
+    """``important`` (≥ threshold damage pixels), ``empty`` (no damage) or ``other``."""
+    classes = np.full(damage_px.shape, "other", dtype="<U9")
+    classes[damage_px >= important_min_damage_px] = "important"
+    classes[damage_px == 0] = "empty"
+    return classes
+
+
+def stratified_split(
+    tile_ids: NDArray[np.str_],
+    classes: NDArray[np.str_],
+    val: SplitCounts,
+    test: SplitCounts,
+    seed: int,
+) -> NDArray[np.str_]:
+    """Fixed-count stratified split: val and test each get a seeded sample of important and
+    empty tiles; every other tile trains.
+
+    Args:
+        tile_ids: ``(n,)`` tile ids (the order of the draw is by id, so it is stable).
+        classes: ``(n,)`` ``important`` / ``empty`` / ``other``.
+        val: Counts of the validation split.
+        test: Counts of the test split.
+        seed: Seed of the draw.
+
+    Raises:
+        TileSetError: If a class has fewer tiles than val + test ask for.
+    """
+    split = np.full(tile_ids.shape, "train", dtype="<U5")
+    rng = np.random.default_rng(seed)
+    for name in ("important", "empty"):
+        wanted_val, wanted_test = getattr(val, name), getattr(test, name)
+        members = np.flatnonzero(classes == name)
+        members = members[np.argsort(tile_ids[members], kind="stable")]
+        if len(members) < wanted_val + wanted_test:
+            raise TileSetError(
+                f"tiles: {len(members)} {name} tiles, but tiles.val.{name} + tiles.test.{name} "
+                f"ask for {wanted_val + wanted_test}"
+            )
+        drawn = rng.permutation(members)
+        split[drawn[:wanted_val]] = "val"
+        split[drawn[wanted_val : wanted_val + wanted_test]] = "test"
+    return split
+
+
+def _atomic_dir(target: Path) -> Path:
+    target.parent.mkdir(parents=True, exist_ok=True)
+    return target.with_name(f".{target.name}.tmp-{uuid.uuid4().hex[:8]}")
+
+
+def _replace_dir(temporary: Path, target: Path) -> None:
+    if target.exists():
+        backup = target.with_name(f".{target.name}.old-{uuid.uuid4().hex[:8]}")
+        os.replace(target, backup)
+        os.replace(temporary, target)
+        shutil.rmtree(backup, ignore_errors=True)
+    else:
+        os.replace(temporary, target)
+
+
+def to_dataset(tiles: TileSet, attrs: dict[str, object] | None = None) -> xr.Dataset:
+    """The xarray form of a tile set (dims ``tile, y, x``)."""
+    table = tiles.table
+    n = len(table)
+    size = next(iter(tiles.layers.values())).shape[1] if tiles.layers else 0
+    res = tiles.resolution_m
+    offsets = (np.arange(size) + 0.5) * res
+    x_west = table["x_west"].to_numpy(dtype=np.float64)
+    y_north = table["y_north"].to_numpy(dtype=np.float64)
+    geotransform = np.stack(
+        [x_west, np.full(n, res), np.zeros(n), y_north, np.zeros(n), np.full(n, -res)], axis=1
+    )
+    crs = pyproj.CRS.from_user_input(tiles.crs)
+    data_vars = {
+        name: (
+            ("tile", "y", "x"),
+            array,
+            {**LAYER_ATTRS.get(name, {}), "grid_mapping": "spatial_ref"},
+        )
+        for name, array in tiles.layers.items()
+    }
+    extra = [c for c in ZARR_TILE_COLUMNS if c in table.columns]
+    coords: dict[str, object] = {
+        "tile": ("tile", table["tile_id"].to_numpy().astype(object)),
+        "x_west": ("tile", x_west, {"units": "m"}),
+        "y_north": ("tile", y_north, {"units": "m"}),
+        "easting": (("tile", "x"), x_west[:, None] + offsets[None, :], {"units": "m"}),
+        "northing": (("tile", "y"), y_north[:, None] - offsets[None, :], {"units": "m"}),
+        "geotransform": (
+            ("tile", "coef"),
+            geotransform,
+            {"description": "GDAL geotransform of each tile"},
+        ),
+        "spatial_ref": (
+            (),
+            0,
+            {"crs_wkt": crs.to_wkt(), "spatial_ref": crs.to_wkt(), "epsg": crs.to_epsg() or 0},
+        ),
+    }
+    for column in extra:
+        values = table[column].to_numpy()
+        coords[column] = ("tile", values.astype(object) if values.dtype.kind in "OUS" else values)
+    dataset = xr.Dataset(data_vars=data_vars, coords=coords)  # type: ignore[arg-type]
+    dataset.attrs.update(
+        {
+            "crs": tiles.crs,
+            "resolution_m": res,
+            "tile_px": int(size),
+            "conventions": "CF-1.8",
+            **(attrs or {}),
+        }
+    )
+    return dataset
+
+
+def write_zarr(tiles: TileSet, path: Path, attrs: dict[str, object] | None = None) -> Path:
+    """Write a tile set as a sharded Zarr v3 store (to a temporary folder, then renamed)."""
+    dataset = to_dataset(tiles, attrs)
+    n = max(1, dataset.sizes["tile"])
+    size = dataset.sizes.get("y", 0)
+    shard = min(n, SHARD_TILES)
+    encoding = (
+        {name: {"chunks": (1, size, size), "shards": (shard, size, size)} for name in tiles.layers}
+        if len(dataset.tile)
+        else {}
+    )
+    temporary = _atomic_dir(path)
+    try:
+        dataset.to_zarr(temporary, mode="w", zarr_format=3, encoding=encoding, consolidated=False)
+        _replace_dir(temporary, path)
+    finally:
+        shutil.rmtree(temporary, ignore_errors=True)
+    return path
+
+
+def open_tiles(path: Path) -> xr.Dataset:
+    """Open a split store lazily with xarray.
+
+    Raises:
+        TileSetError: If ``path`` is not a tile store.
+    """
+    if not Path(path).exists():
+        raise TileSetError(f"{path}: tile store not found (run `dvc repro tiles`)")
+    try:
+        return xr.open_zarr(path, zarr_format=3, consolidated=False)
+    except Exception as error:
+        raise TileSetError(f"{path}: not a readable Zarr tile store: {error}") from None
+
+
+def read_tiles(
+    path: Path, expected_tile_px: int | None = None, expected_resolution_m: float | None = None
+) -> list[Tile]:
+    """Load every tile of a split store into memory.
+
+    Args:
+        path: A split store written by :func:`write_zarr`.
+        expected_tile_px: If given, the tile edge in pixels the caller expects.
+        expected_resolution_m: If given, the pixel size the caller expects.
+
+    Raises:
+        TileSetError: If the store is missing, unreadable, lacks a layer, or was made for
+            another grid.
+    """
+    dataset = open_tiles(path)
+    missing = [name for name in LAYERS if name not in dataset]
+    if missing:
+        raise TileSetError(f"{path}: tile store lacks layer {missing[0]}")
+    size = int(dataset.sizes["y"])
+    resolution = float(dataset.attrs.get("resolution_m", 0.0))
+    if expected_tile_px is not None and size != expected_tile_px:
+        raise TileSetError(
+            f"{path}: tiles are {size} px, expected {expected_tile_px} px (store from another grid)"
+        )
+    if expected_resolution_m is not None and abs(resolution - expected_resolution_m) > 1e-9:
+        raise TileSetError(
+            f"{path}: tiles are at {resolution} m/px, expected {expected_resolution_m} m/px"
+        )
+    arrays = {name: dataset[name].values for name in (*LAYERS, "dem_m") if name in dataset}
+    ids = [str(value) for value in dataset["tile"].values]
+    x_west = dataset["x_west"].values
+    y_north = dataset["y_north"].values
+    return [
+        Tile(
+            tile_id=str(ids[i]),
+            dem=arrays["dem"][i],
+            infra=arrays["infra"][i],
+            flood=arrays["flood"][i],
+            damage=arrays["damage"][i],
+            aoi=arrays["aoi"][i],
+            resolution_m=resolution,
+            origin_xy=(float(x_west[i]), float(y_north[i])),
+            dem_m=arrays["dem_m"][i] if "dem_m" in arrays else None,
+        )
+        for i in range(len(ids))
+    ]
+
+
+def index_frame(table: pd.DataFrame, tile_size_m: float, crs: str) -> gpd.GeoDataFrame:
+    """The tile index as polygons of the tile bounds."""
+    x_west = table["x_west"].to_numpy(dtype=float)
+    y_north = table["y_north"].to_numpy(dtype=float)
+    geometry = shapely.box(x_west, y_north - tile_size_m, x_west + tile_size_m, y_north)
+    return gpd.GeoDataFrame(table.copy(), geometry=geometry, crs=crs)
+
+
+def write_tile_index(frame: gpd.GeoDataFrame, path: Path) -> Path:
+    """Write the tile index GeoPackage (temporary file, then rename)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}.gpkg")
+    try:
+        frame.to_file(temporary, layer="tiles", driver="GPKG")
+        os.replace(temporary, path)
+    finally:
+        temporary.unlink(missing_ok=True)
+    return path
+
+
+def read_tile_index(path: Path) -> gpd.GeoDataFrame:
+    """Read the tile index (columns include ``tile_id``, ``split``, ``class``)."""
+    if not Path(path).exists():
+        raise TileSetError(f"{path}: tile index not found (run `dvc repro tiles`)")
+    return gpd.read_file(path, layer="tiles")

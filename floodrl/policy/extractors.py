@@ -1,0 +1,196 @@
+"""Late-fusion features extractors for the fleet's ``Dict`` observation (paper section 3.5).
+
+The observation holds, for a fleet of ``N`` drones,
+
+* ``image`` — uint8 ``(4·N, H, W)`` egocentric crops, drone-major: channels ``4·i … 4·i+3`` are
+  drone ``i``'s terrain, infrastructure, flood/damage and coverage views (``H = W =
+  observation.crop_px``, 96 by default). SB3 divides it by 255 before the extractor sees it.
+* ``vector`` — float32 ``(4·N,)``, drone-major: drone ``i``'s ``x``, ``y`` (normalised by the map
+  size), ``sin θ`` and ``cos θ``.
+
+Both extractors share one pattern ("late fusion"): a CNN encodes each drone's 4-channel crop and
+a small MLP each drone's 4 kinematic values, with the **weights shared across drones** (the
+drones are processed as one batch of ``B·N``); the per-drone embeddings are concatenated in drone
+order and a fusion MLP maps the fleet's concatenation to the features the policy and value heads
+read. The heads for ``MultiDiscrete([3] * N)`` are SB3's (one linear layer from the features,
+``net_arch=dict(pi=[], vf=[])``, see :func:`floodrl.policy.policy_kwargs`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gymnasium as gym
+import torch as th
+import torch.nn.functional as F
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from torch import nn
+
+CHANNELS_PER_DRONE = 4
+VECTOR_PER_DRONE = 4
+
+
+@dataclass(frozen=True)
+class LateFusionSpec:
+    """Sizes of one late-fusion network.
+
+    Attributes:
+        input_px: The crops are resampled (area averaging) to ``input_px × input_px`` pixels
+            before the CNN; equal to the observation's crop size means no resampling.
+        stem_channels: Output channels of the strided 5×5 stem convolution (stride 2).
+        block_channels: Output channels of each 3×3 convolution block; every block is followed by
+            ReLU and 2×2 max-pooling.
+        cnn_embed: Per-drone visual embedding size (a linear layer after flattening).
+        kin_hidden: Hidden and output sizes of the per-drone kinematic MLP.
+        fusion_hidden: Hidden and output sizes of the fleet fusion MLP; the last one is the
+            features dimension the heads read.
+    """
+
+    input_px: int
+    stem_channels: int
+    block_channels: tuple[int, ...]
+    cnn_embed: int
+    kin_hidden: tuple[int, ...]
+    fusion_hidden: tuple[int, ...]
+
+
+PAPER_SPEC = LateFusionSpec(
+    input_px=96,
+    stem_channels=32,
+    block_channels=(64, 128, 256),
+    cnn_embed=512,
+    kin_hidden=(32, 64),
+    fusion_hidden=(1024, 512),
+)
+"""The paper's network (section 3.5).
+
+Stated by the paper: a 5×5 stride-2 stem, three 3×3 blocks with 2×2 max-pooling and ReLU, 96×96
+input → 256 × 6 × 6 → a 512 embedding per drone; a 32 → 64 kinematic MLP; 576 per drone, 1,728
+for three drones; a 1,024 → 512 fusion MLP. **Chosen here** where the paper is silent: the stem
+has 32 channels and padding 2 (96 → 48 px), the blocks have 64, 128, 256 channels with padding 1
+(48 → 24 → 12 → 6 px after pooling), the 256 × 6 × 6 = 9,216 map is flattened into a linear
+layer to 512, and every layer is followed by ReLU.
+"""
+
+FAST_SPEC = LateFusionSpec(
+    input_px=48,
+    stem_channels=16,
+    block_channels=(32, 32),
+    cnn_embed=128,
+    kin_hidden=(32, 32),
+    fusion_hidden=(256,),
+)
+"""A CPU-sized variant: crops averaged down to 48×48 px inside the network (4 m per pixel), a
+16-channel 5×5 stride-2 stem (48 → 24 px), two 3×3 blocks of 32 channels with 2×2 max-pooling
+(24 → 12 → 6 px), a 128 embedding per drone, a 32 → 32 kinematic MLP and one fusion layer of 256.
+About 50× fewer multiply-adds per sample than :data:`PAPER_SPEC`."""
+
+SPECS: dict[str, LateFusionSpec] = {"paper": PAPER_SPEC, "fast": FAST_SPEC}
+
+
+def _mlp(sizes: tuple[int, ...], in_dim: int) -> tuple[nn.Sequential, int]:
+    layers: list[nn.Module] = []
+    for size in sizes:
+        layers += [nn.Linear(in_dim, size), nn.ReLU()]
+        in_dim = size
+    return nn.Sequential(*layers), in_dim
+
+
+class LateFusionExtractor(BaseFeaturesExtractor):
+    """Per-drone CNN + kinematic MLP with shared weights, fused across the fleet.
+
+    Args:
+        observation_space: ``Dict`` with ``image`` ``(4·N, H, W)`` uint8 and ``vector``
+            ``(4·N,)`` float32.
+        arch: ``"paper"`` or ``"fast"`` (a key of :data:`SPECS`), or a :class:`LateFusionSpec`.
+
+    Attributes:
+        n_drones: ``N``, from the image's channel count.
+        per_drone_dim: Size of one drone's concatenated embedding (576 for the paper's network).
+        fleet_dim: ``N · per_drone_dim`` (1,728 for the paper's network and three drones).
+
+    Raises:
+        ValueError: If the space is not such a ``Dict`` or ``arch`` is unknown.
+    """
+
+    def __init__(self, observation_space: gym.spaces.Dict, arch: str | LateFusionSpec = "fast"):
+        spec = _resolve_spec(arch)
+        image_space, vector_space = _check_space(observation_space)
+        channels, height, width = (int(s) for s in image_space.shape)
+        super().__init__(observation_space, features_dim=spec.fusion_hidden[-1])
+        self.spec = spec
+        self.n_drones = channels // CHANNELS_PER_DRONE
+        self.crop_px = (height, width)
+
+        convs: list[nn.Module] = [
+            nn.Conv2d(CHANNELS_PER_DRONE, spec.stem_channels, kernel_size=5, stride=2, padding=2),
+            nn.ReLU(),
+        ]
+        in_ch = spec.stem_channels
+        for out_ch in spec.block_channels:
+            convs += [nn.Conv2d(in_ch, out_ch, kernel_size=3, padding=1), nn.ReLU(),
+                      nn.MaxPool2d(2)]
+            in_ch = out_ch
+        convs.append(nn.Flatten())
+        self.cnn = nn.Sequential(*convs)
+        with th.no_grad():
+            dummy = th.zeros(1, CHANNELS_PER_DRONE, spec.input_px, spec.input_px)
+            self.cnn_map_dim = int(self.cnn(dummy).shape[1])
+        self.cnn_head = nn.Sequential(nn.Linear(self.cnn_map_dim, spec.cnn_embed), nn.ReLU())
+        self.kinematics, kin_dim = _mlp(spec.kin_hidden, VECTOR_PER_DRONE)
+        self.per_drone_dim = spec.cnn_embed + kin_dim
+        self.fleet_dim = self.n_drones * self.per_drone_dim
+        self.fusion, _ = _mlp(spec.fusion_hidden, self.fleet_dim)
+
+    def encode_drones(self, observations: dict[str, th.Tensor]) -> th.Tensor:
+        """Per-drone embeddings before fusion.
+
+        Args:
+            observations: ``image`` ``(B, 4·N, H, W)`` float in [0, 1] and ``vector``
+                ``(B, 4·N)``.
+
+        Returns:
+            ``(B, N, per_drone_dim)`` float tensor.
+        """
+        image = observations["image"]
+        batch = image.shape[0]
+        crops = image.reshape(batch * self.n_drones, CHANNELS_PER_DRONE, *image.shape[-2:])
+        if crops.shape[-1] != self.spec.input_px or crops.shape[-2] != self.spec.input_px:
+            # Area averaging keeps a small target visible as a fraction instead of dropping it.
+            crops = F.interpolate(crops, size=(self.spec.input_px, self.spec.input_px),
+                                  mode="area")
+        visual = self.cnn_head(self.cnn(crops))
+        kin = self.kinematics(
+            observations["vector"].reshape(batch * self.n_drones, VECTOR_PER_DRONE))
+        return th.cat([visual, kin], dim=1).reshape(batch, self.n_drones, self.per_drone_dim)
+
+    def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:  # type: ignore[override]
+        """Fleet features ``(B, features_dim)`` from a batch of observations."""
+        per_drone = self.encode_drones(observations)
+        return self.fusion(per_drone.reshape(per_drone.shape[0], self.fleet_dim))
+
+
+def _resolve_spec(arch: str | LateFusionSpec) -> LateFusionSpec:
+    if isinstance(arch, LateFusionSpec):
+        return arch
+    if arch not in SPECS:
+        raise ValueError(f"policy.arch: unknown architecture {arch!r}; expected one of "
+                         f"{', '.join(SPECS)}")
+    return SPECS[arch]
+
+
+def _check_space(space: gym.Space) -> tuple[gym.spaces.Box, gym.spaces.Box]:
+    if not isinstance(space, gym.spaces.Dict) or set(space.spaces) != {"image", "vector"}:
+        raise ValueError(f"LateFusionExtractor: expected a Dict(image, vector) space, got {space}")
+    image, vector = space.spaces["image"], space.spaces["vector"]
+    if not isinstance(image, gym.spaces.Box) or len(image.shape) != 3:
+        raise ValueError(f"LateFusionExtractor: image must be a (4N, H, W) Box, got {image}")
+    if not isinstance(vector, gym.spaces.Box) or len(vector.shape) != 1:
+        raise ValueError(f"LateFusionExtractor: vector must be a (4N,) Box, got {vector}")
+    channels = int(image.shape[0])
+    if channels % CHANNELS_PER_DRONE or channels == 0:
+        raise ValueError(f"LateFusionExtractor: image has {channels} channels, expected 4 per drone")
+    if int(vector.shape[0]) != channels // CHANNELS_PER_DRONE * VECTOR_PER_DRONE:
+        raise ValueError(f"LateFusionExtractor: vector has {vector.shape[0]} values for "
+                         f"{channels // CHANNELS_PER_DRONE} drones, expected 4 per drone")
+    return image, vector

@@ -1,0 +1,139 @@
+"""The data stages end to end: fetch → vectors → tiles, on fixtures and on the real EMS data."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import geopandas as gpd
+import numpy as np
+import pytest
+import yaml
+
+from floodrl.config import params_from_dict
+from floodrl.geo.sources import SourceError, read_ems_product
+from floodrl.geo.stages import run_fetch, run_tiles, run_vectors
+from floodrl.geo.tiles import TileSetError, read_tile_index, read_tiles
+
+from .conftest import EMS_REAL, SRTM_REAL
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _params(local: dict[str, Any], **tiles: Any) -> Any:
+    return params_from_dict(
+        {
+            "data": {"scenario": "local", "local": local},
+            "tiles": {
+                "important_min_damage_px": 20,
+                "min_aoi_fraction": 0.5,
+                "val": {"important": 1, "empty": 1},
+                "test": {"important": 0, "empty": 1},
+                **tiles,
+            },
+        }
+    )
+
+
+def _run_all(params: Any, root: Path) -> dict[str, Any]:
+    run_fetch(params, root, progress=False)
+    run_vectors(params, root)
+    return run_tiles(params, root, progress=False)
+
+
+def test_tiny_local_aoi_end_to_end(tiny_aoi: dict[str, Path], tmp_path: Path) -> None:
+    params = _params(
+        {"ems": str(tiny_aoi["ems"]), "osm": str(tiny_aoi["osm"]), "dem": str(tiny_aoi["dem"])}
+    )
+    metrics = _run_all(params, tmp_path)
+    fusion = json.loads((tmp_path / "reports/fusion_metrics.json").read_text())
+    assert fusion["points"] == 5
+    assert (fusion["matched_within"], fusion["matched_nearest"], fusion["fallback"]) == (3, 1, 1)
+    assert metrics["grid_tiles"] == 6
+    index = read_tile_index(tmp_path / "data/tiles/index.gpkg")
+    assert len(index) == 6 and index.crs == "EPSG:25832"
+    kept = index[index["split"] != "excluded"]
+    assert set(kept["split"]) <= {"train", "val", "test"}
+    assert (index["aoi_fraction"] <= 1.0).all()
+    tiles = {
+        t.tile_id: t
+        for s in ("train", "val", "test")
+        for t in read_tiles(tmp_path / f"data/tiles/{s}.zarr")
+    }
+    assert len(tiles) == len(kept)
+    # The destroyed building of the fixture is in the north-west tile.
+    north_west = tiles["E360_N5591"]
+    assert north_west.damage.max() == 3
+    assert north_west.shape == (500, 500) and north_west.dem.dtype == np.uint8
+    # The DEM covers only the western 1.5 km: coverage is recorded per tile.
+    coverage = dict(zip(index["tile_id"], index["dem_coverage"], strict=True))
+    assert coverage["E360_N5591"] == 1.0 and 0.0 < coverage["E361_N5591"] < 1.0
+    assert (tmp_path / "reports/figures/fig1_tile.png").stat().st_size > 10_000
+
+
+def test_aoi_that_overlaps_no_tile(tiny_aoi: dict[str, Path], tmp_path: Path) -> None:
+    params = _params({"ems": str(tiny_aoi["ems"])}, min_aoi_fraction=1.0)
+    run_fetch(params, tmp_path, progress=False)
+    run_vectors(params, tmp_path)
+    with pytest.raises(TileSetError, match="AOI overlaps no tile"):
+        run_tiles(params, tmp_path, progress=False)
+    assert not (tmp_path / "data/tiles").exists()
+
+
+def test_missing_local_file(tmp_path: Path) -> None:
+    params = _params({"ems": str(tmp_path / "nowhere")})
+    with pytest.raises(SourceError, match="nowhere: file given as data.local.ems not found"):
+        run_fetch(params, tmp_path, progress=False)
+
+
+def test_cli_unknown_scenario_is_one_line(tmp_path: Path) -> None:
+    raw = yaml.safe_load((REPO / "params.yaml").read_text())
+    raw["data"]["scenario"] = "atlantis"
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(raw))
+    result = subprocess.run(
+        [sys.executable, "-m", "pipeline.fetch", "--root", str(tmp_path)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert result.returncode == 1
+    lines = result.stderr.strip().splitlines()
+    assert lines == [
+        "error: params: data.scenario: unknown scenario 'atlantis'; expected one of "
+        "synthetic, ahr2021, local"
+    ]
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not EMS_REAL.exists(), reason="../shared/data (real EMSR517 fixture) absent")
+def test_real_aoi15_local_scenario(tmp_path: Path) -> None:
+    params = params_from_dict(
+        {"data": {"scenario": "local", "local": {"ems": str(EMS_REAL), "dem": str(SRTM_REAL)}}}
+    )
+    metrics = _run_all(params, tmp_path)
+    assert 55 < metrics["aoi_area_km2"] < 65
+    assert metrics["splits"]["val"] == 5 and metrics["splits"]["test"] == 5
+    assert 0.2 < metrics["dem_coverage_mean"] < 0.8  # SRTM N50E007 covers only east of 7° E
+    index = read_tile_index(tmp_path / "data/tiles/index.gpkg")
+    points = read_ems_product(EMS_REAL, "EPSG:25832").points
+    assert len(points) == 3814
+    # Every damage point lies inside a target footprint of a kept tile.
+    targets = gpd.read_file(tmp_path / "data/interim/vectors.gpkg", layer="targets")
+    inside = gpd.sjoin(points, targets[["geometry"]], predicate="within")
+    assert inside.index.nunique() == 3814
+    kept = index[index["split"] != "excluded"]
+    located = gpd.sjoin(points, kept[["geometry", "tile_id", "split"]], predicate="within")
+    assert located.index.nunique() == 3814
+    tiles = {
+        t.tile_id: t
+        for s in ("train", "val", "test")
+        for t in read_tiles(tmp_path / f"data/tiles/{s}.zarr")
+    }
+    for tile_id, group in located.groupby("tile_id"):
+        tile = tiles[str(tile_id)]
+        x0, y0 = tile.origin_xy
+        cols = ((group.geometry.x - x0) / tile.resolution_m).astype(int).clip(0, 499)
+        rows = ((y0 - group.geometry.y) / tile.resolution_m).astype(int).clip(0, 499)
+        assert (tile.damage[rows.to_numpy(), cols.to_numpy()] > 0).all()
