@@ -38,6 +38,8 @@ def stage_main(
     parser.add_argument("--root", type=Path, default=Path("."))
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    for noisy in ("pyogrio", "fiona", "rasterio", "matplotlib"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
     try:
         params = load_params(
             args.root / args.params if not args.params.is_absolute() else args.params
