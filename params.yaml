@@ -79,3 +79,79 @@ spawn:
   formation_edge: random         # random | north | east | south | west
   sector_depth_m: 0.0            # uniform_sector: start this far inside the edge (0 = on it)
   min_spawn_separation_m: 100.0  # redraw a spawn with any pair closer than this
+# --- learning (train → evaluate → figures) ----------------------------------------------------
+profile: quick                   # quick (CPU, the default) | paper (paper network, >= 1e6 steps, GPU)
+profiles:                        # what a profile sets on top of policy/ppo/train/evaluate/figures
+  quick: {}                      # the sections below, as written
+  paper:
+    policy: {arch: paper}
+    train: {total_timesteps: 2000000, n_envs: 32, torch_threads: 0, eval_every_steps: 100000,
+            checkpoint_every_steps: 50000}
+    ppo: {n_steps: 128, batch_size: 512, n_epochs: 4}
+policy:
+  arch: fast                     # paper (late fusion on 96x96, sec. 3.5) | fast (same on 32x32)
+ppo:                             # stable_baselines3.PPO arguments
+  learning_rate: 0.0003
+  n_steps: 64                    # decisions per env per rollout
+  batch_size: 256
+  n_epochs: 4
+  gamma: 0.99                    # per decision (0.8 s)
+  gae_lambda: 0.95
+  clip_range: 0.2
+  ent_coef: 0.01
+  vf_coef: 0.5
+  max_grad_norm: 0.5
+  target_kl: null
+  normalize_reward: true         # VecNormalize(norm_obs=False): rewards scaled by the return's std
+train:
+  total_timesteps: 300000        # decisions, summed over envs
+  n_envs: 16                     # envs stepped in one process (BatchedFleetVecEnv)
+  seed: 0
+  torch_threads: 1               # 0 = one per core
+  device: auto                   # auto (CUDA when present) | cpu | cuda
+  eval_every_steps: 20000        # validation on the val tiles (test spawn); best model kept
+  eval_seeds: 4                  # episodes per val tile per validation
+  max_crash_rate: 0.05           # a validation above this crash rate is not "best" if any is below
+  checkpoint_every_steps: 20000  # resumable checkpoints in models/checkpoints (persisted)
+  progress_bar: true
+evaluate:
+  n_seeds: 20                    # episodes per test tile and method (paper 5.2)
+  seed: 100000                   # episode k of every tile uses seed + k, for every method
+  deterministic: true
+  confidence: 0.95
+figures:
+  tile: null                     # test tile of Fig. 2/6 and the GIF; null = most damaged
+  seed: 0                        # evaluation episode (evaluate.seed + this) shown in Fig. 2/6, GIF
+  n_spawn_samples: 40            # episodes per spawn strategy in Fig. 3
+  gif_fps: 12
+  gif_every: 1                   # a GIF frame every this many decisions
+  dpi: 110
+hpo:                             # multi-objective search (paper 4.1-4.2, 5.1): `dvc repro hpo/dvc.yaml`
+  study: floodrl-moo             # Optuna study name; a new search configuration needs a new name
+  storage: null                  # null = sqlite:///hpo/optuna.db; postgresql://... lets workers join
+  n_trials: 20                   # completed trials the study should hold (all workers together)
+  timesteps: 60000               # training decisions per trial (about 3 min with policy.arch fast)
+  eval_every_steps: 20000        # validation within a trial (val tiles, test spawn); best kept
+  eval_seeds: 2                  # episodes per val tile per validation of a trial
+  seed: 0                        # TPE sampler seed
+  n_startup_trials: 8            # random trials before TPE models the front
+  candidates: 4                  # Pareto-front trials retrained with fresh seeds and tested (Fig. 4)
+  retrain_seed: 1000             # candidate k trains with seed retrain_seed + k
+  retrain_timesteps: null        # null = train.total_timesteps
+  heartbeat_interval_s: 60       # running trials record a heartbeat this often
+  grace_period_s: 180            # no heartbeat for this long: the trial is failed and retried
+  max_retry: 2                   # retries of a trial whose worker died
+  space:                         # Table 1; low/high inclusive, log or step sampling, or a fixed value
+    ppo:
+      learning_rate: {low: 1.0e-5, high: 5.0e-4, log: true}
+      ent_coef: {low: 1.0e-6, high: 0.02, log: true}
+    reward:
+      pixel: {low: 1.0e-5, high: 5.0e-4, log: true}
+      flood: {low: 0.005, high: 0.10, step: 0.005}
+      damaged: {low: 0.01, high: 0.20, step: 0.005}
+      destroyed: {low: 0.005, high: 0.20, step: 0.005, above: damaged}  # damaged + increment
+      survival: {low: 0.0, high: 0.10, step: 0.005}
+      crash: {low: 50.0, high: 500.0, step: 25.0}
+      time: {low: 0.001, high: 0.02, log: true}
+      completion: {value: 50.0}
+  order: [flood, damaged, destroyed]  # strictly increasing; violating samples rejected untrained

@@ -341,6 +341,8 @@ class Params:
     train: Train = field(default_factory=lambda: Train())
     evaluate: Evaluate = field(default_factory=lambda: Evaluate())
     figures: Figures = field(default_factory=lambda: Figures())
+    baselines: Baselines = field(default_factory=lambda: Baselines())
+    hpo: Hpo = field(default_factory=lambda: Hpo())
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -592,7 +594,7 @@ class Figures:
         seed: Episode seed of Fig. 2, 6 and the GIF (an evaluation seed offset).
         n_spawn_samples: Episodes drawn per spawn strategy for Fig. 3.
         gif_fps: Frames per second of the GIF.
-        gif_every: Keep every this many physics steps as a GIF frame.
+        gif_every: Keep every this many decisions as a GIF frame.
         dpi: Resolution of the PNG figures.
     """
 
@@ -600,7 +602,7 @@ class Figures:
     seed: int = 0
     n_spawn_samples: int = 40
     gif_fps: int = 12
-    gif_every: int = 4
+    gif_every: int = 1
     dpi: int = 110
 
     def __post_init__(self) -> None:
@@ -640,3 +642,337 @@ def apply_profile(params: Params) -> Params:
         current.update(values)
         changes[section] = from_dict(type(getattr(params, section)), current, prefix=name)
     return dataclasses.replace(params, **changes)
+
+
+# --- Baselines that know what the agent knows (the baselines issue) ---------------------------
+
+PRIOR_MODELS = ("hgb", "logistic")
+CALIBRATIONS = ("isotonic", "none")
+
+
+@dataclass(frozen=True)
+class PriorMap:
+    """The per-pixel damage prior fitted on the training tiles' static layers.
+
+    Attributes:
+        model: ``hgb`` (scikit-learn HistGradientBoosting) or ``logistic`` (logistic regression).
+        samples_per_stratum: Pixels drawn per (tile, infra class, damaged or not) stratum; each
+            carries the weight ``stratum size / drawn`` so the fit sees the true class balance.
+        density_radii_m: Half-sides of the square windows of the building-density features.
+        calibration: ``isotonic`` (on out-of-fold predictions, folds grouped by tile) or ``none``.
+        max_iter: Boosting iterations (``hgb``) or solver iterations (``logistic``).
+        cap_distance_m: Distances to water, roads and buildings are clipped to this.
+    """
+
+    model: str = "hgb"
+    samples_per_stratum: int = 3000
+    density_radii_m: list[float] = field(default_factory=lambda: [50.0, 150.0])
+    calibration: str = "isotonic"
+    max_iter: int = 150
+    cap_distance_m: float = 1000.0
+
+    def __post_init__(self) -> None:
+        _require(self.model in PRIOR_MODELS, "baselines.prior.model",
+                 f"unknown model {self.model!r}; expected one of {', '.join(PRIOR_MODELS)}")
+        _require(self.samples_per_stratum >= 10, "baselines.prior.samples_per_stratum",
+                 "must be >= 10")
+        _require(all(r > 0 for r in self.density_radii_m), "baselines.prior.density_radii_m",
+                 "radii must be > 0")
+        _require(self.calibration in CALIBRATIONS, "baselines.prior.calibration",
+                 f"unknown calibration {self.calibration!r}; expected one of "
+                 f"{', '.join(CALIBRATIONS)}")
+        _require(self.max_iter >= 1, "baselines.prior.max_iter", "must be >= 1")
+        _require(self.cap_distance_m > 0, "baselines.prior.cap_distance_m", "must be > 0")
+
+
+@dataclass(frozen=True)
+class FixedPattern:
+    """The open-loop flight plan found by cross-entropy search on the training tiles.
+
+    Attributes:
+        iterations: Cross-entropy iterations.
+        population: Schedules drawn per iteration.
+        elite_frac: Fraction of the population that refits the distribution.
+        smoothing: Weight of the new elite frequencies in the distribution update.
+        noise_samples: Noisy test spawns every schedule is flown from (common to all schedules).
+        library_size: Best distinct schedules kept; at test time the first one that flies the
+            actual spawn without a crash is used.
+        border_margin_m: A schedule must keep this far inside the map, metres.
+        separation_margin_m: ...and this far beyond ``fleet.min_separation_m`` between drones.
+        coverage_weight: Weight of the coverage fraction added to the mean discovery (breaks
+            ties where the training tiles hold no damage).
+        search_res_m: Cell size of the grid the search scores coverage on, metres (the
+            physics and the safety checks are exact whatever it is).
+    """
+
+    iterations: int = 40
+    population: int = 96
+    elite_frac: float = 0.1
+    smoothing: float = 0.7
+    noise_samples: int = 8
+    library_size: int = 8
+    border_margin_m: float = 5.0
+    separation_margin_m: float = 5.0
+    coverage_weight: float = 0.05
+    search_res_m: float = 8.0
+
+    def __post_init__(self) -> None:
+        _require(self.coverage_weight >= 0, "baselines.fixed_pattern.coverage_weight",
+                 "must be >= 0")
+        _require(self.search_res_m > 0, "baselines.fixed_pattern.search_res_m", "must be > 0")
+        _require(self.iterations >= 1, "baselines.fixed_pattern.iterations", "must be >= 1")
+        _require(self.population >= 4, "baselines.fixed_pattern.population", "must be >= 4")
+        _require(0 < self.elite_frac <= 0.5, "baselines.fixed_pattern.elite_frac",
+                 "must be in (0, 0.5]")
+        _require(0 < self.smoothing <= 1, "baselines.fixed_pattern.smoothing",
+                 "must be in (0, 1]")
+        _require(self.noise_samples >= 1, "baselines.fixed_pattern.noise_samples", "must be >= 1")
+        _require(self.library_size >= 1, "baselines.fixed_pattern.library_size", "must be >= 1")
+        _require(self.border_margin_m >= 0 and self.separation_margin_m >= 0,
+                 "baselines.fixed_pattern.*_margin_m", "must be >= 0")
+
+
+@dataclass(frozen=True)
+class PriorLawnmower:
+    """The Lawnmower fitted per tile to the prior map.
+
+    Attributes:
+        offsets: Lateral offsets of the lane set tried per orientation (spread over one swath).
+        border_margin_m: A plan must keep this far inside the map, metres.
+        separation_margin_m: ...and this far beyond ``fleet.min_separation_m`` between drones.
+    """
+
+    offsets: int = 7
+    border_margin_m: float = 5.0
+    separation_margin_m: float = 5.0
+
+    def __post_init__(self) -> None:
+        _require(self.offsets >= 1, "baselines.prior_lawnmower.offsets", "must be >= 1")
+        _require(self.border_margin_m >= 0 and self.separation_margin_m >= 0,
+                 "baselines.prior_lawnmower.*_margin_m", "must be >= 0")
+
+
+@dataclass(frozen=True)
+class Greedy:
+    """The receding-horizon planner on the prior map.
+
+    Attributes:
+        depth: Decisions searched ahead (the joint tree has ``3^(N·depth)`` leaves).
+        beam: Sequences kept per drone after its own tree is scored (joint search over these).
+        plan_res_m: Cell size of the planning grid, metres.
+        coverage_weight: Value of one newly covered 2 m pixel, in expected damaged pixels.
+        lookahead_m: Length of the corridor ahead of each leaf whose value is added.
+        lookahead_weight: Weight of that corridor's value.
+        update_radius_m: Half-side of the window in which revealed damage rescales the prior.
+        update_strength: Pseudo-count (expected damaged pixels) that damps that rescaling.
+        escape_straight_m: Straight flight before the escape circle of the second escape kind.
+        border_margin_m: Planned poses keep this far inside the map, metres.
+        separation_margin_m: ...and this far beyond ``fleet.min_separation_m`` between drones.
+    """
+
+    depth: int = 3
+    beam: int = 8
+    plan_res_m: float = 8.0
+    coverage_weight: float = 0.01
+    lookahead_m: float = 200.0
+    lookahead_weight: float = 0.5
+    update_radius_m: float = 50.0
+    update_strength: float = 4.0
+    escape_straight_m: float = 200.0
+    border_margin_m: float = 5.0
+    separation_margin_m: float = 10.0
+
+    def __post_init__(self) -> None:
+        _require(1 <= self.depth <= 6, "baselines.greedy.depth", "must be in 1..6")
+        _require(self.beam >= 1, "baselines.greedy.beam", "must be >= 1")
+        _require(self.plan_res_m > 0, "baselines.greedy.plan_res_m", "must be > 0")
+        for name in ("coverage_weight", "lookahead_m", "lookahead_weight", "update_radius_m",
+                     "update_strength", "escape_straight_m", "border_margin_m",
+                     "separation_margin_m"):
+            _require(getattr(self, name) >= 0, f"baselines.greedy.{name}", "must be >= 0")
+
+
+BASELINE_METHODS = ("fixed_pattern", "prior_lawnmower", "greedy_planner")
+
+
+@dataclass(frozen=True)
+class Baselines:
+    """Baselines fitted on the training tiles (fixed pattern, prior Lawnmower, greedy planner).
+
+    Attributes:
+        methods: Which baselines the evaluation flies.
+        seed: Seed of the prior model's sampling and of the cross-entropy search.
+        prior: The damage prior map.
+        fixed_pattern: The open-loop plan search.
+        prior_lawnmower: The prior-fitted Lawnmower.
+        greedy: The receding-horizon planner.
+    """
+
+    methods: list[str] = field(default_factory=lambda: list(BASELINE_METHODS))
+    seed: int = 0
+    prior: PriorMap = field(default_factory=PriorMap)
+    fixed_pattern: FixedPattern = field(default_factory=FixedPattern)
+    prior_lawnmower: PriorLawnmower = field(default_factory=PriorLawnmower)
+    greedy: Greedy = field(default_factory=Greedy)
+
+    def __post_init__(self) -> None:
+        for name in self.methods:
+            _require(name in BASELINE_METHODS, "baselines.methods",
+                     f"unknown method {name!r}; expected any of {', '.join(BASELINE_METHODS)}")
+
+
+# --- Hyperparameter and reward search (the HPO issue) -----------------------------------------
+
+HPO_SECTIONS = ("ppo", "reward")
+HPO_OBJECTIVES = ("discovery", "coverage", "survival_steps")
+
+
+@dataclass(frozen=True)
+class SearchDim:
+    """One dimension of the HPO search space (paper Table 1), as declared in ``params.yaml``.
+
+    Either ``value`` (a fixed value, not searched) or a range ``low``..``high`` (inclusive),
+    sampled uniformly, log-uniformly (``log``) or on the grid ``low, low + step, …`` (``step``).
+    Validated by :class:`Hpo`, which knows the dimension's name.
+
+    Attributes:
+        low: Lower bound, in the unit of the target parameter.
+        high: Upper bound.
+        log: Sample log-uniformly (``low`` must be > 0).
+        step: Grid step; exclusive with ``log``.
+        value: Fixed value; exclusive with a range.
+        above: Another parameter of the same section: the sampled value is then a positive
+            increment added to that parameter's value (``destroyed = damaged + increment``),
+            which keeps ordered weights ordered by construction.
+    """
+
+    low: float | None = None
+    high: float | None = None
+    log: bool = False
+    step: float | None = None
+    value: float | None = None
+    above: str | None = None
+
+
+@dataclass(frozen=True)
+class Hpo:
+    """The multi-objective search over PPO and reward parameters (paper sections 4.1–4.2).
+
+    Attributes:
+        study: Optuna study name.
+        storage: Optuna storage URL (``sqlite:///…``, ``postgresql://…``) or a journal file
+            path (``….log``); None = ``sqlite:///<repo>/hpo/optuna.db``.
+        n_trials: Completed trials the study should hold; every worker stops once it does.
+        timesteps: Training decisions per trial (summed over environments).
+        eval_every_steps: Validation interval within a trial (decisions).
+        eval_seeds: Episodes per validation tile at each validation of a trial.
+        seed: Seed of the TPE sampler (trial ``k`` of a fresh local study is reproducible).
+        n_startup_trials: Random trials before TPE starts modelling.
+        candidates: Pareto-front trials retrained and tested (Fig. 4).
+        retrain_seed: First training seed of the retrained candidates (fresh: not ``train.seed``).
+        retrain_timesteps: Training decisions of a retrained candidate; None =
+            ``train.total_timesteps``.
+        heartbeat_interval_s: A running trial records a heartbeat this often (seconds).
+        grace_period_s: A running trial without a heartbeat for this long is failed and
+            retried (its worker died).
+        max_retry: Retries of a trial whose worker died.
+        space: ``section → parameter → SearchDim`` over ``ppo`` and ``reward``.
+        order: Reward weights that must increase strictly (``flood < damaged < destroyed``);
+            a sample violating it is rejected before any training.
+    """
+
+    study: str = "floodrl-moo"
+    storage: str | None = None
+    n_trials: int = 20
+    timesteps: int = 60_000
+    eval_every_steps: int = 20_000
+    eval_seeds: int = 2
+    seed: int = 0
+    n_startup_trials: int = 8
+    candidates: int = 4
+    retrain_seed: int = 1_000
+    retrain_timesteps: int | None = None
+    heartbeat_interval_s: int = 60
+    grace_period_s: int = 180
+    max_retry: int = 2
+    space: dict[str, dict[str, SearchDim]] = field(default_factory=dict)
+    order: list[str] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        _require(bool(self.study.strip()), "hpo.study", "must not be empty")
+        for name in ("n_trials", "timesteps", "eval_every_steps", "eval_seeds", "candidates",
+                     "heartbeat_interval_s", "grace_period_s"):
+            _require(getattr(self, name) >= 1, f"hpo.{name}", "must be >= 1")
+        _require(self.n_startup_trials >= 0, "hpo.n_startup_trials", "must be >= 0")
+        _require(self.max_retry >= 0, "hpo.max_retry", "must be >= 0")
+        _require(self.retrain_timesteps is None or self.retrain_timesteps >= 1,
+                 "hpo.retrain_timesteps", "must be >= 1 or null")
+        _require(self.grace_period_s > self.heartbeat_interval_s, "hpo.grace_period_s",
+                 "must be longer than hpo.heartbeat_interval_s")
+        targets: dict[str, Any] = {"ppo": Ppo(), "reward": Reward()}
+        for section, dims in self.space.items():
+            _require(section in HPO_SECTIONS, f"hpo.space.{section}",
+                     f"unknown section; expected one of {', '.join(HPO_SECTIONS)}")
+            for key, dim in dims.items():
+                _check_dim(f"hpo.space.{section}.{key}", section, key, dim, dims,
+                           targets[section])
+        _require(len(self.order) != 1, "hpo.order", "needs at least two reward weights")
+        for key in self.order:
+            _require(key in {f.name for f in dataclasses.fields(Reward)}
+                     and isinstance(getattr(Reward(), key), float), f"hpo.order.{key}",
+                     "not a reward weight")
+        for lower, upper in zip(self.order, self.order[1:], strict=False):
+            lo, hi = _dim_bounds(self, lower), _dim_bounds(self, upper)
+            _require(lo[0] < hi[1], "hpo.order",
+                     f"{lower} can never be below {upper} within their ranges")
+
+
+def _check_dim(name: str, section: str, key: str, dim: SearchDim,
+               siblings: dict[str, SearchDim], default: Any) -> None:
+    """Validate one search dimension against the dataclass field it sets."""
+    names = {f.name for f in dataclasses.fields(default)}
+    _require(key in names, name, f"unknown {section} parameter")
+    current = getattr(default, key)
+    _require(not isinstance(current, bool) and isinstance(current, (int, float)), name,
+             "only numeric parameters can be searched")
+    if dim.value is not None:
+        _require(dim.low is None and dim.high is None and dim.step is None and not dim.log
+                 and dim.above is None, name, "a fixed value takes no range")
+        return
+    _require(dim.low is not None and dim.high is not None, name,
+             "needs low and high, or a fixed value")
+    assert dim.low is not None and dim.high is not None
+    _require(dim.low <= dim.high, name, f"low {dim.low} > high {dim.high}")
+    _require(not (dim.log and dim.step is not None), name, "log and step are exclusive")
+    _require(not dim.log or dim.low > 0, name, "log sampling needs low > 0")
+    _require(dim.step is None or dim.step > 0, name, "step must be > 0")
+    if isinstance(current, int):
+        _require(float(dim.low).is_integer() and float(dim.high).is_integer()
+                 and (dim.step is None or float(dim.step).is_integer()), name,
+                 "an integer parameter needs integer low, high and step")
+    if section == "reward":
+        _require(dim.low >= 0, name, "reward weights are >= 0 (penalties are magnitudes)")
+    if dim.above is not None:
+        _require(dim.above in names and dim.above != key, name,
+                 f"above: {dim.above!r} is not another {section} parameter")
+        base = siblings.get(dim.above)
+        _require(base is None or base.above is None, name,
+                 f"above: {dim.above!r} is itself an increment")
+        _require(dim.low > 0, name, "an increment (above) needs low > 0")
+
+
+def _dim_bounds(hpo: Hpo, key: str) -> tuple[float, float]:
+    """Smallest and largest value a reward weight can take under ``hpo.space``."""
+    dims = hpo.space.get("reward", {})
+    dim = dims.get(key)
+    if dim is None:
+        value = float(getattr(Reward(), key))
+        return value, value
+    if dim.value is not None:
+        return float(dim.value), float(dim.value)
+    assert dim.low is not None and dim.high is not None
+    lo, hi = float(dim.low), float(dim.high)
+    if dim.above is not None:
+        base_lo, base_hi = _dim_bounds(hpo, dim.above)
+        lo, hi = lo + base_lo, hi + base_hi
+    return lo, hi

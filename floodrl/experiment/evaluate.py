@@ -23,7 +23,7 @@ import numpy as np
 import pandas as pd
 from numpy.typing import NDArray
 
-from floodrl.config import Fleet, Observation, Reward, Sensor, Spawn
+from floodrl.config import Fleet, Observation, Params, Reward, Sensor, Spawn
 from floodrl.tile import Tile
 
 # Columns of the per-episode table, in order (curves are kept apart, see EpisodeTable).
@@ -60,13 +60,16 @@ class EpisodeTable:
         discovery_curves: ``(n_episodes, n_decisions + 1)`` discovery fraction after each
             decision (row ``i`` belongs to ``rows.iloc[i]``; NaN rows on tiles without targets).
         coverage_curves: ``(n_episodes, n_decisions + 1)`` coverage fraction likewise.
-        decision_s: Seconds of mission time per decision (``dt · action_repeat``).
+        curve_time_s: ``(n_decisions + 1,)`` mission time of each curve point, seconds (the
+            last decision of a full episode is shorter when the horizon is not a multiple of it).
+        trajectories: ``(method, tile_id, seed) → (T + 1, N, 3)`` poses, for the episodes asked
+            for.
     """
 
     rows: pd.DataFrame
     discovery_curves: NDArray[np.float64]
     coverage_curves: NDArray[np.float64]
-    decision_s: float
+    curve_time_s: NDArray[np.float64]
     trajectories: dict[tuple[str, str, int], NDArray[np.float64]] = field(default_factory=dict)
 
     def save_curves(self, path: Path) -> None:
@@ -79,7 +82,7 @@ class EpisodeTable:
             tile_id=self.rows["tile_id"].to_numpy(dtype=str),
             seed=self.rows["seed"].to_numpy(dtype=np.int64),
             discovery=self.discovery_curves, coverage=self.coverage_curves,
-            decision_s=np.float64(self.decision_s))
+            time_s=self.curve_time_s)
         tmp.replace(path)
 
 
@@ -179,6 +182,7 @@ def run_episodes(
     disc_curves: list[NDArray[np.float64]] = []
     cov_curves: list[NDArray[np.float64]] = []
     trajectories: dict[tuple[str, str, int], NDArray[np.float64]] = {}
+    time_s: NDArray[np.float64] = np.zeros(0)
     for tile_index, tile in enumerate(tiles):
         for name, controller in controllers.items():
             obs = [env.reset(seed=int(seed), options={"tile_index": tile_index})[0]
@@ -221,12 +225,18 @@ def run_episodes(
                 })
                 disc_curves.append(np.asarray(m.get("discovery_curve", [math.nan]), float))
                 cov_curves.append(np.asarray(m.get("coverage_curve", [math.nan]), float))
+                times = np.asarray(m.get("curve_time_s", []), float)
+                if len(times) > len(time_s):
+                    time_s = times
             if progress is not None:
                 progress(len(seeds))
-    decision_s = fleet.dt_s * fleet.action_repeat
+    discovery, coverage = _pad(disc_curves), _pad(cov_curves)
+    if len(time_s) != discovery.shape[1]:
+        step_s = fleet.dt_s * fleet.action_repeat
+        time_s = np.arange(discovery.shape[1], dtype=np.float64) * step_s
     return EpisodeTable(rows=pd.DataFrame(rows, columns=list(EPISODE_COLUMNS)),
-                        discovery_curves=_pad(disc_curves), coverage_curves=_pad(cov_curves),
-                        decision_s=decision_s, trajectories=trajectories)
+                        discovery_curves=discovery, coverage_curves=coverage,
+                        curve_time_s=time_s, trajectories=trajectories)
 
 
 def _pad(curves: Sequence[NDArray[np.float64]]) -> NDArray[np.float64]:
@@ -250,3 +260,96 @@ def tile_classes_from_index(index: pd.DataFrame) -> dict[str, str]:
         if column not in index:
             raise ValueError(f"tile index: missing column {column!r}")
     return {str(t): str(c) for t, c in zip(index["tile_id"], index["class"], strict=True)}
+
+
+def evaluate_methods(params: Params, root: Path, tiles: Sequence[Tile],
+                     keep_trajectories: Sequence[tuple[str, int]] = (),
+                     seeds: Sequence[int] | None = None) -> EpisodeTable:
+    """The agent (``models/agent.zip``) and the Lawnmower on ``tiles``, same env instances.
+
+    Raises:
+        ModelFileError: If the model is missing, corrupt or made for another environment.
+    """
+    from floodrl.experiment import common
+    from floodrl.sim.env import FleetCoverageEnv
+
+    agent = load_agent(root / common.MODEL)
+    probe = FleetCoverageEnv(list(tiles[:1]), fleet=params.fleet, sensor=params.sensor,
+                             observation=params.observation, reward=params.reward,
+                             spawn=params.spawn, spawn_mode=params.spawn.test)
+    check_agent_space(agent, probe, root / common.MODEL)
+    if seeds is None:
+        seeds = [params.evaluate.seed + k for k in range(params.evaluate.n_seeds)]
+    classes = common.tile_classes(root) if (root / common.TILE_INDEX).exists() else {}
+    methods = {common.AGENT: agent,
+               common.LAWNMOWER: common.lawnmower_factory(params, tiles[0].size_m[1])}
+    return run_episodes(tiles, methods, seeds, fleet=params.fleet, sensor=params.sensor,
+                        observation=params.observation, reward=params.reward,
+                        spawn=params.spawn, spawn_mode=params.spawn.test, tile_classes=classes,
+                        deterministic=params.evaluate.deterministic,
+                        keep_trajectories=keep_trajectories)
+
+
+def discovery_curve_frame(table: EpisodeTable, confidence: float) -> pd.DataFrame:
+    """Mean discovery after each decision per method, with interval bounds (Fig. 5 data).
+
+    Only episodes on tiles with targets count (discovery is undefined elsewhere). Columns:
+    ``t_s`` (mission time, s), then per method ``<method>``, ``<method>_lo``, ``<method>_hi``.
+    """
+    from floodrl.experiment.stats import mean_ci_curve
+
+    frame = pd.DataFrame({"t_s": table.curve_time_s})
+    for method in table.rows["method"].unique():
+        mask = (table.rows["method"] == method).to_numpy()
+        curves = table.discovery_curves[mask]
+        curves = curves[np.isfinite(curves).all(axis=1)]
+        if len(curves) == 0:
+            continue
+        mean, half = mean_ci_curve(curves, confidence)
+        half = np.nan_to_num(half)
+        frame[method] = mean
+        frame[f"{method}_lo"] = mean - half
+        frame[f"{method}_hi"] = mean + half
+    return frame
+
+
+def run_evaluate(params: Params, root: Path) -> dict[str, Any]:
+    """Stage ``evaluate``: every test tile × ``evaluate.n_seeds`` seeds, agent and Lawnmower.
+
+    Writes ``reports/eval/episodes.csv`` (one row per episode), ``reports/eval/curves.npz``,
+    ``reports/eval/discovery_curve.csv`` (Fig. 5 data), ``reports/metrics.json`` and
+    ``reports/mlflow/evaluate.json``.
+    """
+    import time
+
+    import mlflow
+
+    from floodrl.experiment import common
+    from floodrl.experiment.stats import summarize
+    from floodrl.experiment.tracking import log_metrics, stage_run, write_json_atomic
+
+    tiles = common.load_split(params, root, "test")
+    if not tiles:
+        raise ValueError(f"{root / common.TILES_DIR / 'test.zarr'}: no test tiles")
+    logged = common.sections(params, (*common.ENV_SECTIONS, "evaluate"))
+    with stage_run("evaluate", logged, root, params.data.scenario,
+                   record=root / common.RUNS_DIR / "evaluate.json"):
+        started = time.perf_counter()
+        table = evaluate_methods(params, root, tiles)
+        wall = time.perf_counter() - started
+        common.write_csv(table.rows, root / common.EPISODES)
+        table.save_curves(root / common.CURVES)
+        common.write_csv(discovery_curve_frame(table, params.evaluate.confidence),
+                         root / common.DISCOVERY_CURVE)
+        summary = summarize(table.rows, params.evaluate.confidence)
+        write_json_atomic(root / common.METRICS, summary)
+        for group, methods in summary.items():
+            for method, metrics in methods.items():
+                log_metrics({f"{group}/{method}/{metric}": value["mean"]
+                             for metric, value in metrics.items()})
+                log_metrics({f"{group}/{method}/{metric}_ci95": value["ci95"]
+                             for metric, value in metrics.items()})
+        log_metrics({"eval_wall_s": wall, "n_episodes": float(len(table.rows))})
+        for path in (common.METRICS, common.EPISODES, common.DISCOVERY_CURVE):
+            mlflow.log_artifact(str(root / path), "eval")
+    return summary

@@ -156,7 +156,9 @@ def redact_uri(uri: str) -> str:
 
 
 def log_metrics(values: Mapping[str, float], step: int | None = None) -> None:
-    """Log finite numeric values to the active run; NaN and infinities are skipped."""
+    """Log finite numeric values to the active run, if any; NaN and infinities are skipped."""
+    if mlflow.active_run() is None:
+        return
     clean = {k: float(v) for k, v in values.items()
              if isinstance(v, (int, float)) and math.isfinite(float(v))}
     if clean:
@@ -190,7 +192,7 @@ class MlflowWriter(KVWriter):
     names (``rollout/ep_rew_mean``, ``train/value_loss``, ``time/fps``).
     """
 
-    def write(self, key_values: dict[str, Any], key_excluded: dict[str, tuple[str, ...] | None],
+    def write(self, key_values: dict[str, Any], key_excluded: dict[str, tuple[str, ...]],
               step: int = 0) -> None:
         """Log the numeric values of one dump at ``step``."""
         values: dict[str, float] = {}
@@ -205,8 +207,7 @@ class MlflowWriter(KVWriter):
                 except (TypeError, ValueError):
                     continue
             values[key] = float(value)
-        if mlflow.active_run() is not None:
-            log_metrics(values, step=step)
+        log_metrics(values, step=step)
 
     def close(self) -> None:
         """Nothing to release: the run is closed by :func:`stage_run`."""

@@ -146,8 +146,8 @@ def is_better(row: Mapping[str, float], best: Mapping[str, float] | None,
     return _score(row) > _score(best)
 
 
-def validate(controller: Predictor | Callable[[Sequence[Any]], Predictor], val_tiles: Sequence[Tile], params: Params,
-             n_seeds: int) -> dict[str, float]:
+def validate(controller: Predictor | Callable[[Sequence[Any]], Predictor],
+             val_tiles: Sequence[Tile], params: Params, n_seeds: int) -> dict[str, float]:
     """Mean validation metrics of ``controller`` (test-style spawn, seeds ``0 … n_seeds−1``)."""
     table = run_episodes(val_tiles, {"m": controller}, list(range(VAL_SEED0, VAL_SEED0 + n_seeds)),
                          fleet=params.fleet, sensor=params.sensor,
@@ -200,19 +200,26 @@ class _TrainingCallback(BaseCallback):
             self.logger.record_mean("episode/crash_rate", float(bool(metrics.get("crashed"))))
         if self.bar is not None:
             self.bar.update(self.training_env.num_envs)
+        row = None
         if self.num_timesteps >= self.state["next_eval"]:
-            self._validate()
-            self.state["next_eval"] += self.params.train.eval_every_steps
-        if self.num_timesteps >= self.state["next_checkpoint"]:
-            self.state["next_checkpoint"] += self.params.train.checkpoint_every_steps
+            while self.state["next_eval"] <= self.num_timesteps:
+                self.state["next_eval"] += self.params.train.eval_every_steps
+            row = self._validate()
+        if row is not None or self.num_timesteps >= self.state["next_checkpoint"]:
+            # A validation is always followed by a checkpoint, so the kept best model and the
+            # state that describes it never disagree after a kill.
+            while self.state["next_checkpoint"] <= self.num_timesteps:
+                self.state["next_checkpoint"] += self.params.train.checkpoint_every_steps
             self.save_checkpoint()
+        if row is not None and self.on_validation is not None:
+            self.on_validation(row)
         return True
 
     def _on_rollout_end(self) -> None:
         elapsed = max(time.monotonic() - self.t0, 1e-9)
         self.logger.record("time/steps_per_s", (self.num_timesteps - self.steps0) / elapsed)
 
-    def _validate(self) -> None:
+    def _validate(self) -> dict[str, float]:
         row = validate(self.model, self.val_tiles, self.params, self.params.train.eval_seeds)
         row["step"] = float(self.num_timesteps)
         row["wall_s"] = float(self.state.get("wall_s_before", 0.0) + time.monotonic() - self.t0)
@@ -227,8 +234,7 @@ class _TrainingCallback(BaseCallback):
             self.bar.set_postfix(val_disc=f"{row['discovery']:.3f}",
                                  val_cov=f"{row['coverage']:.3f}",
                                  val_crash=f"{row['crash_rate']:.2f}")
-        if self.on_validation is not None:
-            self.on_validation(row)
+        return row
 
     def save_checkpoint(self) -> None:
         """Model, normaliser, state — each written to a temporary name, then renamed."""
@@ -346,7 +352,9 @@ def train_agent(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params: 
     callback.t0 = t0
     # A final validation, unless the last one was at this very step.
     if not state["history"] or state["history"][-1]["step"] < model.num_timesteps:
-        callback._validate()
+        row = callback._validate()
+        if on_validation is not None:
+            on_validation(row)
     callback.save_checkpoint()
     venv.close()
 
@@ -359,3 +367,50 @@ def train_agent(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params: 
                        best=dict(state["best"]), history=list(state["history"]),
                        resumed_from=resumed_from, device=device,
                        baseline=dict(state.get("baseline") or {}))
+
+
+def run_train(params: Params, root: Path) -> dict[str, Any]:
+    """Stage ``train``: PPO on the training tiles, the best model on the validation tiles.
+
+    Writes ``models/agent.zip``, ``reports/train/history.csv`` (one row per validation),
+    ``reports/train/metrics.json`` and ``reports/mlflow/train.json``; checkpoints live in
+    ``models/checkpoints`` (a DVC output with ``persist: true``, so a re-run after a kill
+    resumes).
+    """
+    import mlflow
+    import pandas as pd
+
+    from floodrl.config import apply_profile
+    from floodrl.experiment import common
+    from floodrl.experiment.tracking import stage_run
+
+    params = apply_profile(params)
+    train_tiles = common.load_split(params, root, "train")
+    val_tiles = common.load_split(params, root, "val")
+    logged = common.sections(params, ("profile", *common.ENV_SECTIONS, "policy", "ppo", "train"))
+    with stage_run("train", logged, root, params.data.scenario,
+                   record=root / common.RUNS_DIR / "train.json"):
+        mlflow.log_params({"n_train_tiles": len(train_tiles), "n_val_tiles": len(val_tiles)})
+        result = train_agent(train_tiles, val_tiles, params, root / common.MODEL,
+                             root / common.CHECKPOINTS,
+                             baseline=common.lawnmower_factory(params, val_tiles[0].size_m[1]))
+        common.write_csv(pd.DataFrame(result.history), root / common.TRAIN_HISTORY)
+        best = {k: v for k, v in result.best.items() if k not in ("step", "wall_s")}
+        metrics = {
+            "steps": result.num_timesteps,
+            "wall_s": round(result.wall_s, 1),
+            "steps_per_s": round(result.steps_per_s, 1),
+            "resumed_from": result.resumed_from,
+            "device": result.device,
+            "arch": params.policy.arch,
+            "best_step": int(result.best["step"]),
+            "val": {"agent": best, "lawnmower": result.baseline},
+        }
+        write_json_atomic(root / common.TRAIN_METRICS, metrics)
+        log_metrics({"train_wall_s": result.wall_s, "train_steps_per_s": result.steps_per_s,
+                     "best_step": result.best["step"],
+                     **{f"best_val/{k}": v for k, v in best.items()}})
+        mlflow.log_artifact(str(root / common.MODEL), "model")
+        for path in (common.TRAIN_HISTORY, common.TRAIN_METRICS):
+            mlflow.log_artifact(str(root / path), "train")
+    return metrics

@@ -16,6 +16,18 @@ the real sources deliver, so the same readers consume it:
 
 The valley's orientation, meanders and village positions are drawn from the seed, so rivers and
 villages fall anywhere inside any 1 km tile: there is no bias toward tile centres.
+
+Like real EMS data, only damaged buildings inside the AOI get a ``builtUpP`` point; most points
+lie inside their building's footprint, about 5 % a few metres beside it and about 3 % belong to
+buildings missing from the OSM file, so the fusion's nearest-building and fallback paths run
+too. On the default 8 km × 6 km config a few tiles hold over 2,000 damaged 2 m pixels while
+most hold none. Everything is vectorised (KD-trees, B-spline noise, raster polygonisation): a
+200 km² AOI takes seconds.
+
+Usage::
+
+    paths = write_synthetic_scenario(Path("data/raw/synthetic"), params.data.synthetic, seed)
+    paths.ems_dir, paths.osm, paths.dem
 """
 
 from __future__ import annotations
@@ -61,6 +73,12 @@ SLOPE_LENGTH_M = 320.0  # e-folding length of the valley sides
 DEM_DLAT = 1.0 / 3600.0  # Copernicus GLO-30 spacing between 50° and 60° N: 1″ × 1.5″
 DEM_DLON = 1.5 / 3600.0
 DEM_NODATA = -32768.0
+# Damage score: 0.9 tanh(depth / 2.5 m) + 1.2 exp(-distance from the bank / 50 m) + noise.
+DESTROYED_SCORE = 1.25
+DAMAGED_SCORE = 0.95
+# Plateau and slope roughness: (wavelength in metres, amplitude in metres) per octave.
+HILL_OCTAVES = [(4000.0, 30.0), (2000.0, 20.0), (1000.0, 10.0), (500.0, 5.0), (250.0, 2.5),
+                (120.0, 1.2)]
 
 ROAD_HALF_WIDTH_M = {"primary": 4.0, "secondary": 3.0, "residential": 2.75, "track": 1.5}
 ROAD_INFO = {
@@ -160,33 +178,41 @@ def _curve(start: Arr, heading: float, length: float, rng: np.random.Generator,
     return _Line(xy)
 
 
-class _Waves:
-    """A smooth random field: a sum of plane waves with unit standard deviation.
+class _Noise:
+    """Multi-octave value noise: seeded random lattices read as cubic B-spline coefficients.
+
+    Each octave's lattice is rotated by a random angle, so no direction is preferred. The sum
+    has about unit standard deviation when the amplitudes' squares sum to one.
 
     Args:
         rng: Random generator.
-        n: Number of waves.
-        lam_min: Shortest wavelength, metres.
-        lam_max: Longest wavelength, metres.
-        exponent: Amplitude grows with wavelength as ``lambda ** exponent``.
+        centre: ``(2,)`` centre of the area the field must cover, metres.
+        radius_m: Half extent of that area, metres (points beyond read the lattice's edge).
+        octaves: ``(wavelength_m, amplitude)`` pairs.
     """
 
-    def __init__(self, rng: np.random.Generator, n: int, lam_min: float, lam_max: float,
-                 exponent: float) -> None:
-        lam = np.exp(rng.uniform(np.log(lam_min), np.log(lam_max), n))
-        ang = rng.uniform(0, 2 * np.pi, n)
-        self.k = (2 * np.pi / lam)[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=1)
-        self.phase = rng.uniform(0, 2 * np.pi, n)
-        amp = lam**exponent
-        self.amp = amp / np.sqrt(np.sum(amp**2) / 2.0)
+    _BSPLINE_STD = 151.0 / 315.0  # std of a 2-D cubic B-spline with unit-variance coefficients
+
+    def __init__(self, rng: np.random.Generator, centre: Arr, radius_m: float,
+                 octaves: list[tuple[float, float]]) -> None:
+        self.centre = np.asarray(centre, dtype=np.float64)
+        self.radius = float(radius_m)
+        self.octaves: list[tuple[float, float, Arr, Arr]] = []
+        for lam, amp in octaves:
+            n = int(math.ceil(2 * self.radius / lam)) + 4
+            ang = rng.uniform(0, 2 * np.pi)
+            rot = np.array([[math.cos(ang), -math.sin(ang)], [math.sin(ang), math.cos(ang)]])
+            values = rng.standard_normal((n, n))
+            self.octaves.append((lam, amp / self._BSPLINE_STD, rot, values))
 
     def __call__(self, pts: Arr) -> Arr:
         """Field values at ``(N, 2)`` points (metres, EPSG:25832)."""
-        rel = pts - np.array([ORIGIN_E, ORIGIN_N])
-        out = np.empty(len(rel))
-        for a in range(0, len(rel), 262_144):  # chunks keep the (N, waves) matrix small
-            chunk = rel[a:a + 262_144]
-            out[a:a + 262_144] = np.cos(chunk @ self.k.T + self.phase) @ self.amp
+        rel = np.asarray(pts, dtype=np.float64) - self.centre
+        out = np.zeros(len(rel))
+        for lam, amp, rot, values in self.octaves:
+            ij = (rel @ rot + self.radius) / lam + 1.5
+            out += amp * ndimage.map_coordinates(values, ij.T, order=3, mode="nearest",
+                                                 prefilter=False)
         return out
 
 
@@ -203,11 +229,11 @@ def _smoothstep(x: Arr) -> Arr:
 class _Tributary:
     line: _Line  # from the river outward, metres
     z0: float  # floor height at the confluence, metres
-    grade: float  # floor gradient, m/m
+    rise_m: float  # floor rise from the mouth to the head, metres
+    concavity: float  # exponent of the long profile (> 1: gentle near the mouth)
     floor_m: float  # half width of the flat floor, metres
     side_slope: float  # rise of the sides, m/m
     reach_m: float  # beyond this distance the side valley cannot undercut the main terrain
-    side: int
 
 
 @dataclass
@@ -220,32 +246,46 @@ class _Road:
 class _Terrain:
     """Analytic terrain: main valley, side valleys, plateau noise and the river channel."""
 
-    def __init__(self, axis: _Line, wf: Arr, zf: Arr, relief: Arr, river: _Line,
-                 river_hw: Arr, river_z: Arr, tributaries: list[_Tributary],
-                 hills: _Waves, detail: _Waves, terrace: _Waves) -> None:
-        self.axis, self.wf, self.zf, self.relief = axis, wf, zf, relief
+    def __init__(self, axis: _Line, width_field: _Noise, relief_field: _Noise,
+                 floor_plane: tuple[float, Arr, Arr], river: _Line, river_hw: Arr, river_z: Arr,
+                 tributaries: list[_Tributary], hills: _Noise, terrace: _Noise) -> None:
+        self.axis = axis
+        self.width_field, self.relief_field, self.floor_plane = (width_field, relief_field,
+                                                                 floor_plane)
         self.river, self.river_hw, self.river_z = river, river_hw, river_z
         self.tributaries = tributaries
-        self.hills, self.detail, self.terrace = hills, detail, terrace
+        self.hills, self.terrace = hills, terrace
 
     def elevation(self, pts: Arr) -> Arr:
         """Surface height (water level over the channel) at ``(N, 2)`` points, metres."""
-        dv, iv = self.axis.tree.query(pts, workers=-1)
-        wf = self.wf[iv]
+        dv, _ = self.axis.tree.query(pts, workers=-1)
+        wf = _floor_half_width(self.width_field, pts)
         u = np.maximum(dv - wf, 0.0)
         ter = 0.5 + 0.5 * np.clip(self.terrace(pts) / 1.5, -1.0, 1.0)
         # The floor rises gently from the axis to the foot of the slopes, unevenly along the
         # valley, so part of the floor stays dry at a given water level.
-        floor = 0.5 + 3.0 * np.clip(dv / wf, 0.0, 1.0) * (0.3 + 0.7 * ter)
-        z = self.zf[iv] + floor + self.relief[iv] * (1.0 - np.exp(-((u / SLOPE_LENGTH_M) ** 1.3)))
+        floor = 0.3 + 2.6 * np.clip(dv / wf, 0.0, 1.0) * (0.2 + 0.8 * ter)
+        z = (_floor_base(self.floor_plane, pts) + floor
+             + _relief(self.relief_field, pts) * (1.0 - np.exp(-((u / SLOPE_LENGTH_M) ** 1.3))))
         for trib in self.tributaries:
-            d, i = trib.line.tree.query(pts, distance_upper_bound=trib.reach_m, workers=-1)
-            ok = np.isfinite(d)
-            zt = (trib.z0 + trib.grade * trib.line.t[i[ok]]
-                  + trib.side_slope * np.maximum(d[ok] - trib.floor_m, 0.0))
-            z[ok] = np.minimum(z[ok], zt)
-        rough = 28.0 * self.hills(pts) + 3.0 * self.detail(pts)
-        z += rough * _smoothstep(u / 250.0)
+            # Only points in the side valley's reach box need the (costlier) tree query.
+            lo = trib.line.xy.min(axis=0) - trib.reach_m
+            hi = trib.line.xy.max(axis=0) + trib.reach_m
+            near = np.flatnonzero(np.all((pts >= lo) & (pts <= hi), axis=1))
+            if len(near) == 0:
+                continue
+            d, i = trib.line.tree.query(pts[near], distance_upper_bound=trib.reach_m,
+                                        workers=-1)
+            hit = np.isfinite(d)
+            ok, d, i = near[hit], d[hit], i[hit]
+            zt = (trib.z0 + trib.rise_m * (trib.line.t[i] / trib.line.length) ** trib.concavity
+                  + trib.side_slope * np.maximum(d - trib.floor_m, 0.0))
+            # A smooth minimum rounds the rims of the side valleys on the slopes; on the main
+            # floor (k → 0) it is the plain minimum, so the floor keeps its height.
+            k = 0.5 + 12.0 * _smoothstep(u[ok] / 200.0)
+            zo = z[ok]
+            z[ok] = np.minimum(zo, zt) - k * np.log1p(np.exp(-np.abs(zo - zt) / k))
+        z += self.hills(pts) * _smoothstep(u / 250.0)
         dr, ir = self.river.tree.query(pts, distance_upper_bound=40.0, workers=-1)
         wet = np.isfinite(dr)
         wet[wet] = dr[wet] < self.river_hw[ir[wet]]
@@ -319,28 +359,37 @@ def _building_tags(rng: np.random.Generator, n: int) -> tuple[Arr, Arr]:
 
 
 def _along(rng: np.random.Generator, line: _Line, t0: float, t1: float, road_hw: float,
-           centre_t: float, spread_m: float, density: float) -> _Buildings:
-    """Building lots on both sides of ``line`` between arc lengths ``t0`` and ``t1`` (metres)."""
+           centre_t: float, spread_m: float, density: float, back_row: float = 0.0) -> _Buildings:
+    """Building lots on both sides of ``line`` between arc lengths ``t0`` and ``t1`` (metres).
+
+    Lots are 12–24 m apart; a lot is built with probability ``density`` falling off as a
+    Gaussian of width ``spread_m`` around ``centre_t``; with probability ``back_row`` a second
+    building stands behind the first (courtyard farms and rear houses of the Ahr villages).
+    """
     if t1 - t0 < 10:
         return _Buildings.empty()
-    gaps = rng.uniform(14.0, 27.0, int((t1 - t0) / 14.0) + 2)
+    gaps = rng.uniform(12.0, 24.0, int((t1 - t0) / 12.0) + 2)
     t = t0 + np.cumsum(gaps)
     t = t[t < t1]
     parts = []
+    n = len(t)
+    xy, tan, nor = line.sample(t)
+    heading = np.arctan2(tan[:, 1], tan[:, 0])
     for side in (-1.0, 1.0):
-        n = len(t)
         p = density * np.exp(-0.5 * ((t - centre_t) / spread_m) ** 2)
         keep = rng.random(n) < p
-        big = rng.random(n) < 0.14
-        w = np.where(big, rng.uniform(15.0, 25.0, n), rng.uniform(8.0, 15.0, n))
-        d = np.where(big, rng.uniform(12.0, 22.0, n), rng.uniform(8.0, 13.0, n))
-        setback = rng.uniform(3.0, 10.0, n)
-        xy, tan, nor = line.sample(t)
-        centre = xy + side * nor * (road_hw + setback + d / 2)[:, None]
-        angle = np.arctan2(tan[:, 1], tan[:, 0]) + rng.normal(0.0, 0.04, n)
-        tag, res = _building_tags(rng, n)
-        tag = np.where(big & (tag == "garage"), "yes", tag)
-        parts.append(_Buildings(centre[:, 0], centre[:, 1], w, d, angle, tag, res).take(keep))
+        behind = keep & (rng.random(n) < back_row)
+        dist = road_hw + rng.uniform(3.0, 10.0, n)
+        for row in (keep, behind):
+            big = rng.random(n) < 0.14
+            w = np.where(big, rng.uniform(15.0, 25.0, n), rng.uniform(8.0, 15.0, n))
+            d = np.where(big, rng.uniform(12.0, 22.0, n), rng.uniform(8.0, 13.0, n))
+            centre = xy + side * nor * (dist + d / 2)[:, None]
+            dist = dist + d + rng.uniform(4.0, 10.0, n)
+            angle = heading + rng.normal(0.0, 0.04, n)
+            tag, res = _building_tags(rng, n)
+            tag = np.where(big & (tag == "garage"), "yes", tag)
+            parts.append(_Buildings(centre[:, 0], centre[:, 1], w, d, angle, tag, res).take(row))
     return _Buildings.concat(parts)
 
 
@@ -360,6 +409,8 @@ class _Scene:
     point_src: Arr  # EMS or_src_id
     flood: list[tuple[Polygon, str]]
     flood_grid: tuple[Arr, Affine]  # class raster (0 dry, 1 flooded area, 2 trace) + transform
+    depth: Arr  # flood depth at each building's centre, metres (0 where dry)
+    bank: Arr  # distance of each building's centre from the river bank, metres
 
 
 def _aoi_polygon(rng: np.random.Generator, width: float, height: float) -> Polygon:
@@ -384,13 +435,19 @@ def _aoi_polygon(rng: np.random.Generator, width: float, height: float) -> Polyg
                                                                                    strict=True))
         if (k + 1) % 4 in cuts:
             ring.append((ax + ux * end + nx * 2.0, ay + uy * end + ny * 2.0))
-    poly = Polygon(ring)
+    # Keep every vertex strictly inside the box, so the AOI's bounds never spill into a
+    # further row or column of 1 km tiles after a lon/lat round trip.
+    xy = np.array(ring)
+    xy[:, 0] = np.clip(xy[:, 0], x0 + 2.0, x1 - 2.0)
+    xy[:, 1] = np.clip(xy[:, 1], y0 + 2.0, y1 - 2.0)
+    poly = Polygon(xy)
     return poly if poly.is_valid else poly.buffer(0)
 
 
 def _valley_axis(rng: np.random.Generator, aoi_box: tuple[float, float, float, float],
-                 region: tuple[float, float, float, float]) -> _Line:
-    """The main valley's centre line: random orientation and meanders, crossing the AOI."""
+                 region: tuple[float, float, float, float]) -> tuple[_Line, Arr]:
+    """The main valley's centre line (random orientation and meanders, crossing the AOI) and
+    its mean direction as a ``(2,)`` unit vector."""
     theta = rng.uniform(0.0, np.pi)
     d = np.array([math.cos(theta), math.sin(theta)])
     n = np.array([-d[1], d[0]])
@@ -409,7 +466,23 @@ def _valley_axis(rng: np.random.Generator, aoi_box: tuple[float, float, float, f
     phase = rng.uniform(0, 2 * np.pi, 3)
     f = np.sum(amp[:, None] * (np.sin(2 * np.pi * s[None, :] / lam[:, None] + phase[:, None])
                                - np.sin(phase)[:, None]), axis=0)
-    return _Line(p0[None, :] + s[:, None] * d[None, :] + f[:, None] * n[None, :]).resampled()
+    return _Line(p0[None, :] + s[:, None] * d[None, :] + f[:, None] * n[None, :]).resampled(), d
+
+
+def _floor_half_width(field: _Noise, pts: Arr) -> Arr:
+    """Half width of the flat valley floor at ``(N, 2)`` points, 90–230 m."""
+    return 160.0 + 58.0 * np.clip(field(pts), -1.2, 1.2)
+
+
+def _relief(field: _Noise, pts: Arr) -> Arr:
+    """Height of the plateau above the valley floor at ``(N, 2)`` points, 130–240 m."""
+    return 185.0 + 42.0 * np.clip(field(pts), -1.3, 1.3)
+
+
+def _floor_base(plane: tuple[float, Arr, Arr], pts: Arr) -> Arr:
+    """Valley-floor base height at ``(N, 2)`` points: a plane sloping down the valley, metres."""
+    z0, gradient, origin = plane
+    return z0 - (pts - origin) @ gradient
 
 
 def _inside(pts: Arr, box_: tuple[float, float, float, float], shrink: float = 0.0) -> Arr:
@@ -426,6 +499,11 @@ def _stratified(rng: np.random.Generator, idx: Arr, n: int) -> Arr:
 
 
 def _build_scene(config: SyntheticData, seed: int) -> _Scene:
+    """Generate the whole scene in memory, in metres (EPSG:25832).
+
+    Each concern (valley, noise, villages, farms, damage, points, tracks, flood patches) draws
+    from its own child of one ``SeedSequence``, so the scene depends on the seed alone.
+    """
     streams_rng = [np.random.default_rng(s) for s in np.random.SeedSequence(
         [int(seed), 0x5E17_A4D2]).spawn(8)]
     r_geo, r_noise, r_vil, r_farm, r_dmg, r_pts, r_tracks, r_flood = streams_rng
@@ -435,16 +513,21 @@ def _build_scene(config: SyntheticData, seed: int) -> _Scene:
               aoi_box[2] + GEN_MARGIN_M, aoi_box[3] + GEN_MARGIN_M)
     aoi = _aoi_polygon(r_geo, width, height)
 
-    # Main valley: floor half width, relief and a floor sloping downstream.
-    axis = _valley_axis(r_geo, aoi_box, region)
+    # Main valley. Floor width, relief and the floor's downstream slope are smooth fields in
+    # space, not functions of distance along the valley, so the terrain has no creases where
+    # two bends of the valley are equally near.
+    axis, direction = _valley_axis(r_geo, aoi_box, region)
     t = axis.t
-    lam_w, lam_r = r_geo.uniform(2500.0, 6000.0), r_geo.uniform(4000.0, 9000.0)
-    wf = 90.0 + 140.0 * (0.5 + 0.5 * np.sin(2 * np.pi * t / lam_w + r_geo.uniform(0, 2 * np.pi)))
-    relief = 185.0 + 55.0 * np.sin(2 * np.pi * t / lam_r + r_geo.uniform(0, 2 * np.pi))
     centre = np.array([(aoi_box[0] + aoi_box[2]) / 2, (aoi_box[1] + aoi_box[3]) / 2])
-    t_ref = t[int(axis.tree.query(centre)[1])]
-    flow = float(r_geo.choice([-1.0, 1.0]))
-    zf = r_geo.uniform(160.0, 230.0) - flow * r_geo.uniform(0.002, 0.004) * (t - t_ref)
+    radius = 0.5 * math.hypot(width, height) + DEM_MARGIN_M + 3000.0
+    width_field = _Noise(r_geo, centre, radius, [(6000.0, 0.8), (3000.0, 0.6)])
+    relief_field = _Noise(r_geo, centre, radius, [(8000.0, 0.8), (4000.0, 0.6)])
+    floor_plane = (float(r_geo.uniform(160.0, 230.0)),
+                   direction * float(r_geo.choice([-1.0, 1.0]) * r_geo.uniform(0.002, 0.004)),
+                   centre)
+    wf = _floor_half_width(width_field, axis.xy)
+    relief = _relief(relief_field, axis.xy)
+    zf = _floor_base(floor_plane, axis.xy)
 
     # River: meanders inside the floor; same vertex indexing as the axis.
     lam1 = r_geo.uniform(380.0, 800.0)
@@ -466,23 +549,22 @@ def _build_scene(config: SyntheticData, seed: int) -> _Scene:
     if np.all(sides == sides[0]):
         sides[-1] = -sides[0]
     for k, ic in enumerate(_stratified(r_geo, inside, n_trib)):
-        side = int(sides[k])
-        out = side * axis.normal[ic]
+        out = int(sides[k]) * axis.normal[ic]
         heading = math.atan2(out[1], out[0]) + r_geo.uniform(-0.7, 0.7)
-        length = r_geo.uniform(1200.0, 3200.0)
+        length = r_geo.uniform(1500.0, 4000.0)
         line = _curve(river.xy[ic], heading, length, r_geo, r_geo.uniform(0.1, 0.35),
                       r_geo.uniform(600.0, 1500.0))
-        slope = r_geo.uniform(0.3, 0.45)
+        slope = r_geo.uniform(0.25, 0.4)
         floor = r_geo.uniform(15.0, 35.0)
         tributaries.append(_Tributary(
             line=line, z0=float(zf[ic] + 1.0),
-            grade=float(np.clip(relief[ic] / length * r_geo.uniform(1.0, 1.2), 0.03, 0.2)),
-            floor_m=floor, side_slope=slope, reach_m=floor + (relief[ic] + 80.0) / slope,
-            side=side))
-    terrain = _Terrain(axis, wf, zf, relief, river, river_hw, river_z, tributaries,
-                       hills=_Waves(r_noise, 24, 400.0, 5000.0, 0.9),
-                       detail=_Waves(r_noise, 16, 60.0, 300.0, 0.5),
-                       terrace=_Waves(r_noise, 6, 400.0, 2000.0, 0.5))
+            rise_m=float(relief[ic] * r_geo.uniform(1.0, 1.15)),
+            concavity=float(r_geo.uniform(0.9, 1.25)),
+            floor_m=floor, side_slope=slope, reach_m=floor + (relief[ic] + 80.0) / slope))
+    terrain = _Terrain(axis, width_field, relief_field, floor_plane, river, river_hw, river_z,
+                       tributaries,
+                       hills=_Noise(r_noise, centre, radius, HILL_OCTAVES),
+                       terrace=_Noise(r_noise, centre, radius, [(1500.0, 0.8), (700.0, 0.6)]))
 
     # Roads: the main road on one side of the floor, clear of the river's meander belt.
     roads: list[_Road] = []
@@ -508,7 +590,116 @@ def _build_scene(config: SyntheticData, seed: int) -> _Scene:
         roads.append(_Road("secondary", road, {"highway": "secondary", "ref": f"L {80 + k}"}))
 
     # Villages: most on the main road in the valley floor, the rest up the side-valley roads.
-    n_vil = config.n_villages
+    village = _villages(r_vil, config.n_villages, aoi_box, region, axis, wf, main, main_side,
+                        river, river_hw, side_roads, roads)
+
+    # Forest tracks climb from the valley roads onto the plateau.
+    n_tracks = max(1, int(round(config.width_km * config.height_km / 5.0)))
+    trunk = np.concatenate([r.line.xy for r in roads if r.kind in ("primary", "secondary")])
+    trunk = trunk[_inside(trunk, aoi_box)]
+    if len(trunk) == 0:
+        trunk = np.array([centre])
+    for p in trunk[r_tracks.integers(len(trunk), size=n_tracks)]:
+        _, iv = axis.tree.query(p)
+        away = p - axis.xy[iv]
+        heading = math.atan2(away[1], away[0]) if np.hypot(*away) > 1 else r_tracks.uniform(
+            0, 2 * np.pi)
+        track = _curve(p, heading + r_tracks.uniform(-0.9, 0.9), r_tracks.uniform(900.0, 2600.0),
+                       r_tracks, r_tracks.uniform(0.2, 0.6), r_tracks.uniform(500.0, 1500.0))
+        roads.append(_Road("track", track, {"highway": "track", "tracktype": "grade3"}))
+
+    # Farms: scattered near roads and tracks, away from river and villages, each with a track.
+    farms = _farms(r_farm, config.n_farms, aoi_box, river, roads, village)
+
+    buildings = _filter_buildings(_Buildings.concat([village, farms]), roads, river, river_hw,
+                                  streams, region)
+
+    # Flood extent from HAND, connected to the river, split into standing water and traces.
+    fh = config.flood_height_m
+    corridor = float(np.max(wf)) + 300.0 + SLOPE_LENGTH_M * (
+        -math.log(1.0 - min(fh + 3.0, 0.9 * float(np.min(relief))) / float(np.min(relief)))
+    ) ** (1 / 1.3)
+    patches = _Noise(r_flood, centre, radius, [(300.0, 0.8), (120.0, 0.6)])
+    classes, transform, hand_grid = _flood_grid(terrain, aoi_box, fh, corridor, patches)
+    flood = _flood_polygons(classes, transform, aoi)
+
+    depth, bank, in_osm, bi, pts, grade, src = _damage_points(
+        r_dmg, r_pts, buildings, classes, hand_grid, aoi_box, aoi, fh, river, river_hw)
+    return _Scene(aoi=aoi, aoi_box=aoi_box, region=region, terrain=terrain, roads=roads,
+                  streams=streams, buildings=buildings, in_osm=in_osm, points=pts,
+                  point_building=bi, point_grade=grade, point_src=src, flood=flood,
+                  flood_grid=(classes, transform), depth=depth, bank=bank)
+
+
+def _damage_points(r_dmg: np.random.Generator, r_pts: np.random.Generator,
+                   buildings: _Buildings, classes: Arr, hand_grid: Arr,
+                   aoi_box: tuple[float, float, float, float], aoi: Polygon, fh: float,
+                   river: _Line, river_hw: Arr) -> tuple[Arr, Arr, Arr, Arr, Arr, Arr, Arr]:
+    """Damage grades and EMS points from flood depth at each building and its bank distance.
+
+    A flooded building gets a point with probability 0.93, one just above the water line 0.2,
+    any other 0.002 (interpreters' false alarms); only centres inside the AOI count. Points
+    lie inside the footprint, 5 % of them 1–7 m outside it; 3 % of the buildings with a point
+    are left out of OSM.
+
+    Returns:
+        Per building: flood depth (m) and distance from the bank (m) and whether OSM holds it;
+        per point: building index, ``(P, 2)`` position (m), grade 1–3 and EMS ``or_src_id``.
+    """
+    n_b = len(buildings)
+    col = np.floor((buildings.cx - aoi_box[0]) / FLOOD_RES_M).astype(np.int64)
+    row = np.floor((aoi_box[3] - buildings.cy) / FLOOD_RES_M).astype(np.int64)
+    on_grid = (col >= 0) & (col < classes.shape[1]) & (row >= 0) & (row < classes.shape[0])
+    wet = np.zeros(n_b, dtype=bool)
+    hand_b = np.full(n_b, np.inf)
+    wet[on_grid] = classes[row[on_grid], col[on_grid]] > 0
+    hand_b[on_grid] = hand_grid[row[on_grid], col[on_grid]]
+    dr, ir = river.tree.query(np.stack([buildings.cx, buildings.cy], axis=1))
+    bank = np.maximum(dr - river_hw[ir], 0.0)
+    depth = np.where(wet, np.clip(fh - hand_b, 0.0, None), 0.0)
+    # Deep water and the fast current near the channel destroy; shallow water far from it
+    # leaves buildings possibly damaged.
+    score = (0.9 * np.tanh(depth / 2.5) + 1.2 * np.exp(-bank / 50.0)
+             + r_dmg.normal(0.0, 0.2, n_b))
+    grade = np.where(score > DESTROYED_SCORE, 3, np.where(score > DAMAGED_SCORE, 2, 1))
+    near = ~wet & (hand_b < fh + 1.5)
+    p_point = np.where(wet, 0.93, np.where(near, 0.2, 0.002))
+    grade = np.where(wet, grade, np.where(r_dmg.random(n_b) < 0.1, 2, 1))
+    centre_in = shapely.contains_xy(aoi, buildings.cx, buildings.cy)
+    has_point = (r_dmg.random(n_b) < p_point) & centre_in
+
+    # EMS points: mostly inside the footprint, some a few metres outside, some buildings
+    # missing from OSM (the fusion then falls back to a fixed square).
+    bi = np.flatnonzero(has_point)
+    m = len(bi)
+    outside = r_pts.random(m) < 0.05
+    lx = r_pts.uniform(-0.35, 0.35, m) * buildings.w[bi]
+    ly = r_pts.uniform(-0.35, 0.35, m) * buildings.d[bi]
+    pt_side = r_pts.choice([-1.0, 1.0], m)
+    across = r_pts.random(m) < 0.5
+    gap = r_pts.uniform(1.0, 7.0, m)
+    lx = np.where(outside & ~across, pt_side * (buildings.w[bi] / 2 + gap), lx)
+    ly = np.where(outside & across, pt_side * (buildings.d[bi] / 2 + gap), ly)
+    c, s = np.cos(buildings.angle[bi]), np.sin(buildings.angle[bi])
+    pts = np.stack([buildings.cx[bi] + c * lx - s * ly, buildings.cy[bi] + s * lx + c * ly], 1)
+    keep = shapely.contains_xy(aoi, pts[:, 0], pts[:, 1])
+    bi, pts = bi[keep], pts[keep]
+    in_osm = np.ones(n_b, dtype=bool)
+    in_osm[bi[r_pts.random(len(bi)) < 0.03]] = False
+    src = np.where(r_pts.random(len(bi)) < 0.07, 4, 994)
+    return depth, bank, in_osm, bi, pts, grade[bi], src
+
+
+def _villages(r_vil: np.random.Generator, n_vil: int, aoi_box: tuple[float, float, float, float],
+              region: tuple[float, float, float, float], axis: _Line, wf: Arr, main: _Line,
+              main_side: float, river: _Line, river_hw: Arr, side_roads: list[_Line],
+              roads: list[_Road]) -> _Buildings:
+    """Village buildings; their streets are appended to ``roads``.
+
+    About 80 % of the villages (as many as fit, one per ~650 m of valley) sit on the main road
+    in the valley floor, spread along it at random offsets; each has side streets and often a
+    bridge and a street on the far bank. The rest sit on the side-valley roads, above the flood.
+    """
     aoi_idx = np.flatnonzero(_inside(main.xy, aoi_box, 150.0))
     capacity = max(1, int(len(aoi_idx) * STEP_M / 650.0))
     n_main = min(n_vil, capacity, max(1, int(round(0.8 * n_vil)))) if n_vil else 0
@@ -518,13 +709,25 @@ def _build_scene(config: SyntheticData, seed: int) -> _Scene:
         tc = float(main.t[ic])
         half = r_vil.uniform(175.0, 450.0)
         parts.append(_along(r_vil, main, tc - half, tc + half, ROAD_HALF_WIDTH_M["primary"],
-                            tc, half / 1.3, 0.92))
-        n_streets = max(1, int(round(2 * half / 140.0)))
+                            tc, half / 1.3, 0.95, back_row=0.4))
+        if r_vil.random() < 0.6:
+            # A bridge and a street along the far bank, like the two halves of an Ahr village.
+            h2 = half * r_vil.uniform(0.5, 0.9)
+            i0, i1 = np.searchsorted(main.t, [tc - h2, tc + h2])
+            far_off = -main_side * r_vil.uniform(0.6, 0.7) * wf
+            far = _Line(axis.xy[i0:i1] + far_off[i0:i1, None] * axis.normal[i0:i1])
+            if far.length > 60.0:
+                ends = np.stack([main.xy[ic], axis.xy[ic] + far_off[ic] * axis.normal[ic]])
+                roads.append(_Road("residential", _Line(ends).resampled(),
+                                   {"highway": "residential", "bridge:name": "Ahrbrücke"}))
+                roads.append(_Road("residential", far, {"highway": "residential"}))
+                parts.append(_along(r_vil, far, 0.0, far.length, ROAD_HALF_WIDTH_M["residential"],
+                                    far.length / 2, far.length / 2.5, 0.9, back_row=0.3))
+        n_streets = max(1, int(round(2 * half / 110.0)))
         for ts in tc - half + 25 + (np.arange(n_streets) + r_vil.uniform(0.1, 0.9, n_streets)) \
                 * (2 * half - 50) / n_streets:
             p, _, nor = main.sample(np.array([ts]))
-            side = float(r_vil.choice([-1.0, 1.0]))
-            out = side * nor[0]
+            out = float(r_vil.choice([-1.0, 1.0])) * nor[0]
             street = _curve(p[0], math.atan2(out[1], out[0]) + r_vil.uniform(-0.35, 0.35),
                             r_vil.uniform(80.0, 280.0), r_vil, r_vil.uniform(0.0, 0.3), 400.0)
             dr, ir = river_tree.query(street.xy)
@@ -536,7 +739,7 @@ def _build_scene(config: SyntheticData, seed: int) -> _Scene:
             roads.append(_Road("residential", street, {"highway": "residential"}))
             parts.append(_along(r_vil, street, 10.0, street.length - 4.0,
                                 ROAD_HALF_WIDTH_M["residential"], street.length / 2,
-                                1e9, 0.85))
+                                1e9, 0.85, back_row=0.2))
     for _ in range(n_vil - n_main):
         if not side_roads:
             break
@@ -554,107 +757,40 @@ def _build_scene(config: SyntheticData, seed: int) -> _Scene:
         roads.append(_Road("residential", street, {"highway": "residential"}))
         parts.append(_along(r_vil, street, 10.0, street.length - 4.0,
                             ROAD_HALF_WIDTH_M["residential"], street.length / 2, 1e9, 0.8))
-    village = _Buildings.concat(parts)
-
-    # Farms: scattered, away from river, roads and villages; a track to the nearest road.
-    road_xy = np.concatenate([r.line.xy for r in roads])
-    road_tree = cKDTree(road_xy)
-    farms = _farms(r_farm, config.n_farms, aoi_box, river, road_tree, road_xy, village, roads)
-
-    # Forest tracks on the plateau.
-    n_tracks = max(1, int(round(config.width_km * config.height_km / 6.0)))
-    cand = np.stack([r_tracks.uniform(region[0], region[2], 8 * n_tracks),
-                     r_tracks.uniform(region[1], region[3], 8 * n_tracks)], axis=1)
-    dv, iv = axis.tree.query(cand)
-    cand = cand[dv > wf[iv] + 400.0][:n_tracks]
-    for p in cand:
-        track = _curve(p, r_tracks.uniform(0, 2 * np.pi), r_tracks.uniform(900.0, 2800.0),
-                       r_tracks, r_tracks.uniform(0.2, 0.6), r_tracks.uniform(500.0, 1500.0))
-        roads.append(_Road("track", track, {"highway": "track", "tracktype": "grade3"}))
-
-    buildings = _filter_buildings(_Buildings.concat([village, farms]), roads, river, river_hw,
-                                  streams, region)
-
-    # Flood extent from HAND, connected to the river, split into standing water and traces.
-    fh = config.flood_height_m
-    corridor = float(np.max(wf)) + 300.0 + SLOPE_LENGTH_M * (
-        -math.log(1.0 - min(fh + 3.0, 0.9 * float(np.min(relief))) / float(np.min(relief)))
-    ) ** (1 / 1.3)
-    classes, transform, hand_grid = _flood_grid(terrain, aoi_box, fh, corridor, r_flood)
-    flood = _flood_polygons(classes, transform, aoi)
-
-    # Damage from flood depth at the building and distance to the river bank.
-    n_b = len(buildings)
-    col = np.floor((buildings.cx - aoi_box[0]) / FLOOD_RES_M).astype(np.int64)
-    row = np.floor((aoi_box[3] - buildings.cy) / FLOOD_RES_M).astype(np.int64)
-    on_grid = (col >= 0) & (col < classes.shape[1]) & (row >= 0) & (row < classes.shape[0])
-    wet = np.zeros(n_b, dtype=bool)
-    hand_b = np.full(n_b, np.inf)
-    wet[on_grid] = classes[row[on_grid], col[on_grid]] > 0
-    hand_b[on_grid] = hand_grid[row[on_grid], col[on_grid]]
-    dr, ir = river.tree.query(np.stack([buildings.cx, buildings.cy], axis=1))
-    bank = np.maximum(dr - river_hw[ir], 0.0)
-    depth = np.where(wet, np.clip(fh - hand_b, 0.0, None), 0.0)
-    score = (0.55 * np.clip(depth / fh, 0.0, 1.5) + 0.45 * np.exp(-bank / 70.0)
-             + r_dmg.normal(0.0, 0.12, n_b))
-    grade = np.where(score > 0.85, 3, np.where(score > 0.62, 2, 1))
-    near = ~wet & (hand_b < fh + 1.5)
-    p_point = np.where(wet, 0.93, np.where(near, 0.2, 0.002))
-    grade = np.where(wet, grade, np.where(r_dmg.random(n_b) < 0.1, 2, 1))
-    centre_in = shapely.contains_xy(aoi, buildings.cx, buildings.cy)
-    has_point = (r_dmg.random(n_b) < p_point) & centre_in
-
-    # EMS points: mostly inside the footprint, some a few metres outside, some buildings
-    # missing from OSM (the fusion then falls back to a fixed square).
-    bi = np.flatnonzero(has_point)
-    m = len(bi)
-    outside = r_pts.random(m) < 0.05
-    lx = r_pts.uniform(-0.35, 0.35, m) * buildings.w[bi]
-    ly = r_pts.uniform(-0.35, 0.35, m) * buildings.d[bi]
-    side = r_pts.choice([-1.0, 1.0], m)
-    across = r_pts.random(m) < 0.5
-    gap = r_pts.uniform(1.0, 7.0, m)
-    lx = np.where(outside & ~across, side * (buildings.w[bi] / 2 + gap), lx)
-    ly = np.where(outside & across, side * (buildings.d[bi] / 2 + gap), ly)
-    c, s = np.cos(buildings.angle[bi]), np.sin(buildings.angle[bi])
-    pts = np.stack([buildings.cx[bi] + c * lx - s * ly, buildings.cy[bi] + s * lx + c * ly], 1)
-    keep = shapely.contains_xy(aoi, pts[:, 0], pts[:, 1])
-    bi, pts = bi[keep], pts[keep]
-    in_osm = np.ones(n_b, dtype=bool)
-    in_osm[bi[r_pts.random(len(bi)) < 0.03]] = False
-    src = np.where(r_pts.random(len(bi)) < 0.07, 4, 994)
-    return _Scene(aoi=aoi, aoi_box=aoi_box, region=region, terrain=terrain, roads=roads,
-                  streams=streams, buildings=buildings, in_osm=in_osm, points=pts,
-                  point_building=bi, point_grade=grade[bi], point_src=src, flood=flood,
-                  flood_grid=(classes, transform))
+    return _Buildings.concat(parts)
 
 
 def _farms(rng: np.random.Generator, n_farms: int, aoi_box: tuple[float, float, float, float],
-           river: _Line, road_tree: cKDTree, road_xy: Arr, village: _Buildings,
-           roads: list[_Road]) -> _Buildings:
-    """Farmsteads of 2–5 buildings around a yard, each linked to the nearest road by a track."""
-    if n_farms == 0:
+           river: _Line, roads: list[_Road], village: _Buildings) -> _Buildings:
+    """Farmsteads of 2–5 buildings around a yard, 70–320 m off a road, linked by a track."""
+    if n_farms == 0 or not roads:
         return _Buildings.empty()
-    cand = np.stack([rng.uniform(aoi_box[0] + 60, aoi_box[2] - 60, 30 * n_farms + 50),
-                     rng.uniform(aoi_box[1] + 60, aoi_box[3] - 60, 30 * n_farms + 50)], axis=1)
+    road_xy = np.concatenate([r.line.xy for r in roads])
+    road_nor = np.concatenate([r.line.normal for r in roads])
+    road_tree = cKDTree(road_xy)
+    n_cand = 40 * n_farms + 100
+    at = rng.integers(len(road_xy), size=n_cand)
+    cand = (road_xy[at] + road_nor[at] * (rng.choice([-1.0, 1.0], n_cand)
+                                          * rng.uniform(70.0, 320.0, n_cand))[:, None])
     d_river, _ = river.tree.query(cand)
-    d_road, i_road = road_tree.query(cand)
-    ok = (d_river > 90.0) & (d_road > 60.0)
+    d_road, _ = road_tree.query(cand)
+    ok = (d_river > 90.0) & (d_road > 60.0) & _inside(cand, aoi_box, 60.0)
     if len(village):
         d_vil, _ = cKDTree(np.stack([village.cx, village.cy], 1)).query(cand)
         ok &= d_vil > 130.0
     chosen: list[int] = []
-    for k in np.flatnonzero(ok):
-        if all(math.dist(cand[k], cand[j]) > 250.0 for j in chosen):
-            chosen.append(int(k))
+    for kc in np.flatnonzero(ok):
+        if all(math.dist(cand[kc], cand[j]) > 250.0 for j in chosen):
+            chosen.append(int(kc))
             if len(chosen) == n_farms:
                 break
     slots = np.array([[-25.0, 25.0], [-25.0, -25.0], [6.0, 28.0], [6.0, -28.0], [-52.0, 0.0],
                       [-25.0, 0.0]])
     parts = []
     for k in chosen:
-        yard, target = cand[k], road_xy[i_road[k]]
-        u = (target - yard) / max(float(np.hypot(*(target - yard))), 1e-9)
+        yard, target = cand[k], road_xy[at[k]]
+        length = float(np.hypot(*(target - yard)))
+        u = (target - yard) / max(length, 1e-9)
         base = math.atan2(u[1], u[0])
         n = int(rng.integers(2, 6))
         pick = rng.permutation(len(slots))[:n]
@@ -670,9 +806,8 @@ def _farms(rng: np.random.Generator, n_farms: int, aoi_box: tuple[float, float, 
         cy = yard[1] + s * off[:, 0] + c * off[:, 1]
         angle = base + rng.choice([0.0, np.pi / 2], n) + rng.normal(0.0, 0.05, n)
         parts.append(_Buildings(cx, cy, w, d, angle, kind, kind == "farm"))
-        length = float(np.hypot(*(target - yard)))
-        track = _Line(yard[None, :] + np.outer(np.linspace(0.0, 1.0, max(2, int(length / STEP_M)
-                                                                           + 1)), target - yard))
+        track = _Line(yard[None, :] + np.outer(
+            np.linspace(0.0, 1.0, max(2, int(length / STEP_M) + 1)), target - yard))
         roads.append(_Road("track", track, {"highway": "track", "tracktype": "grade2"}))
     return _Buildings.concat(parts)
 
@@ -717,7 +852,7 @@ def _filter_buildings(b: _Buildings, roads: list[_Road], river: _Line, river_hw:
 
 
 def _flood_grid(terrain: _Terrain, aoi_box: tuple[float, float, float, float], fh: float,
-                corridor: float, rng: np.random.Generator) -> tuple[Arr, Affine, Arr]:
+                corridor: float, patch_noise: _Noise) -> tuple[Arr, Affine, Arr]:
     """Flood classes on a ``FLOOD_RES_M`` grid over the AOI box (row 0 north).
 
     Returns:
@@ -740,7 +875,7 @@ def _flood_grid(terrain: _Terrain, aoi_box: tuple[float, float, float, float], f
     connected = np.isin(labels, seeds[seeds > 0])
     event = connected & ~channel
     # Standing water stays in low patches; elsewhere the receded flood left traces.
-    patches = _Waves(rng, 8, 150.0, 600.0, 0.3)(pts).reshape(ny, nx)
+    patches = patch_noise(pts).reshape(ny, nx)
     standing = event & (hand < 0.55 * fh) & (patches > 0.35)
     classes = np.where(standing, 1, np.where(event, 2, 0)).astype(np.uint8)
     transform = Affine(FLOOD_RES_M, 0.0, x0, 0.0, -FLOOD_RES_M, y1)
@@ -751,7 +886,7 @@ def _flood_polygons(classes: Arr, transform: Affine, aoi: Polygon) -> list[tuple
     out: list[tuple[Polygon, str]] = []
     names = {1: "Flooded area", 2: "Flood trace"}
     for geom, value in shapes(classes, mask=classes > 0, connectivity=4, transform=transform):
-        poly = as_shape(geom).simplify(4.0, preserve_topology=True)
+        poly = as_shape(geom).simplify(7.0, preserve_topology=True)
         if not poly.is_valid:
             poly = shapely.make_valid(poly)
         for part in _polygon_parts(poly.intersection(aoi)):
@@ -784,7 +919,7 @@ def _to_lonlat() -> Transformer:
     return Transformer.from_crs(UTM_CRS, "EPSG:4326", always_xy=True)
 
 
-def _atomic_write(path: Path, write: Callable[[Path], None]) -> None:
+def _atomic_write(path: Path, write: Callable[[Path], object]) -> None:
     """Write via ``write(tmp)`` to a temporary name next to ``path``, then rename."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
@@ -890,7 +1025,7 @@ def _write_ems(scene: _Scene, ems_dir: Path, rng: np.random.Generator, tr: Trans
         for part in _line_parts(LineString(road.line.xy).intersection(scene.aoi)):
             for seg in _segments(part):
                 mx, my = seg.interpolate(0.5, normalized=True).coords[0]
-                col, row = (int(math.floor(v)) for v in inv * (mx, my))
+                col, row = (int(math.floor(v)) for v in inv @ (mx, my))
                 wet = (0 <= row < classes.shape[0] and 0 <= col < classes.shape[1]
                        and classes[row, col] > 0)
                 grade = (str(rng.choice(GRADES, p=[0.4, 0.45, 0.15])) if wet
@@ -933,7 +1068,7 @@ class _OsmWriter:
 
     def way(self, xy: Arr, tags: dict[str, str], closed: bool = False) -> None:
         """Add a way through ``(N, 2)`` metre coordinates (``closed``: repeat the first node)."""
-        if closed and np.allclose(xy[0], xy[-1]):
+        if closed and np.allclose(xy[0], xy[-1], rtol=0.0, atol=1e-6):
             xy = xy[:-1]
         lon, lat = self.tr.transform(xy[:, 0], xy[:, 1])
         ids = range(self.next_node, self.next_node + len(xy))

@@ -73,17 +73,18 @@ layer to 512, and every layer is followed by ReLU.
 """
 
 FAST_SPEC = LateFusionSpec(
-    input_px=48,
+    input_px=32,
     stem_channels=16,
     block_channels=(32, 32),
     cnn_embed=128,
     kin_hidden=(32, 32),
     fusion_hidden=(256,),
 )
-"""A CPU-sized variant: crops averaged down to 48×48 px inside the network (4 m per pixel), a
-16-channel 5×5 stride-2 stem (48 → 24 px), two 3×3 blocks of 32 channels with 2×2 max-pooling
-(24 → 12 → 6 px), a 128 embedding per drone, a 32 → 32 kinematic MLP and one fusion layer of 256.
-About 50× fewer multiply-adds per sample than :data:`PAPER_SPEC`."""
+"""A CPU-sized variant of the same late fusion: crops averaged down to 32×32 px inside the
+network (6 m per pixel for the camera channels), a 16-channel 5×5 stride-2 stem (32 → 16 px), two
+3×3 blocks of 32 channels with 2×2 max-pooling (16 → 8 → 4 px, 512 values), a 128 embedding per
+drone, a 32 → 32 kinematic MLP and one fusion layer of 256. About 60× fewer multiply-adds per
+sample than :data:`PAPER_SPEC` (2.2 M against 139 M per drone)."""
 
 SPECS: dict[str, LateFusionSpec] = {"paper": PAPER_SPEC, "fast": FAST_SPEC}
 
@@ -189,7 +190,8 @@ def _check_space(space: gym.Space) -> tuple[gym.spaces.Box, gym.spaces.Box]:
         raise ValueError(f"LateFusionExtractor: vector must be a (4N,) Box, got {vector}")
     channels = int(image.shape[0])
     if channels % CHANNELS_PER_DRONE or channels == 0:
-        raise ValueError(f"LateFusionExtractor: image has {channels} channels, expected 4 per drone")
+        raise ValueError(f"LateFusionExtractor: image has {channels} channels, "
+                         "expected 4 per drone")
     if int(vector.shape[0]) != channels // CHANNELS_PER_DRONE * VECTOR_PER_DRONE:
         raise ValueError(f"LateFusionExtractor: vector has {vector.shape[0]} values for "
                          f"{channels // CHANNELS_PER_DRONE} drones, expected 4 per drone")

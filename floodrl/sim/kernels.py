@@ -55,6 +55,57 @@ def _clip_interval(lo: float, hi: float, a: float, b: float, half: float) -> tup
 
 
 @njit(cache=True)
+def _row_interval(row: int, x: float, y: float, c: float, s: float, half_m: float, res: float,
+                  map_h: float, w_px: int) -> tuple[int, int]:
+    """Columns ``[c0, c1]`` of grid row ``row`` whose cell centres lie in the footprint.
+
+    The row's centre line cuts the square (centre ``(x, y)``, heading ``(c, s)``, half-side
+    ``half_m``) in one interval: the intersection of the slabs ``|d·h| <= half`` and
+    ``|d·r| <= half``. Returns ``c0 > c1`` when empty.
+    """
+    dy = map_h - (row + 0.5) * res - y
+    lo, hi = _clip_interval(-1e30, 1e30, c, dy * s, half_m)
+    lo, hi = _clip_interval(lo, hi, s, -dy * c, half_m)
+    if lo > hi:
+        return 0, -1
+    c0 = max(0, int(math.ceil((x + lo) / res - 0.5)))
+    c1 = min(w_px - 1, int(math.floor((x + hi) / res - 0.5)))
+    return c0, c1
+
+
+@njit(cache=True)
+def _row_range(x: float, y: float, c: float, s: float, half_m: float, res: float, map_h: float,
+               h_px: int) -> tuple[int, int]:
+    """Grid rows ``[r0, r1]`` that the footprint's bounding box touches."""
+    ext = half_m * (abs(c) + abs(s))
+    r0 = max(0, int(math.ceil((map_h - (y + ext)) / res - 0.5)))
+    r1 = min(h_px - 1, int(math.floor((map_h - (y - ext)) / res - 0.5)))
+    return r0, r1
+
+
+@njit(cache=True)
+def _stamp_span(cov: NDArray[np.uint8], tgt: NDArray[np.uint8], row: int, c0: int, c1: int,
+                gains: NDArray[np.int64]) -> None:
+    new = 0
+    n_flood = 0
+    n_dam = 0
+    n_des = 0
+    for col in range(c0, c1 + 1):
+        if cov[row, col] == 0:
+            cov[row, col] = COVERED
+            new += 1
+            t = tgt[row, col]
+            if t != 0:
+                n_flood += t & 1
+                n_dam += (t >> 1) & 1
+                n_des += (t >> 2) & 1
+    gains[0] += new
+    gains[1] += n_flood
+    gains[2] += n_dam
+    gains[3] += n_des
+
+
+@njit(cache=True)
 def stamp_footprint(
     cov: NDArray[np.uint8],
     tgt: NDArray[np.uint8],
@@ -64,13 +115,18 @@ def stamp_footprint(
     half_m: float,
     res: float,
     gains: NDArray[np.int64],
+    prev_x: float = math.nan,
+    prev_y: float = math.nan,
+    prev_heading: float = math.nan,
 ) -> None:
     """Mark the cells under one square footprint as covered and count what is new.
 
     A cell is under the footprint when its centre lies inside the square of half-side ``half_m``
     centred on ``(x, y)`` and aligned with ``heading``. The square is rasterised row by row: each
-    grid row's centre line cuts the square in one interval of columns (intersection of the two
-    slabs ``|d·h| <= half`` and ``|d·r| <= half``), so only cells under the footprint are visited.
+    grid row's centre line cuts it in one interval of columns (:func:`_row_interval`), so only
+    cells under the footprint are visited. When the same drone's previous pose is given (not
+    NaN), cells of that previous footprint are skipped: its stamp, computed by the same integer
+    row intervals, already covered them, so only the leading sliver is visited.
 
     Args:
         cov: ``(H, W)`` uint8 coverage grid, 0 or ``COVERED``; updated in place.
@@ -82,39 +138,39 @@ def stamp_footprint(
         res: Cell size, metres.
         gains: ``(4,)`` int64 accumulators, incremented by newly covered cells, newly seen flood,
             damaged and destroyed cells.
+        prev_x: The previous footprint's centre east, or NaN for none.
+        prev_y: The previous footprint's centre north.
+        prev_heading: The previous footprint's heading.
     """
     h_px, w_px = cov.shape
     map_h = h_px * res
     c = math.cos(heading)
     s = math.sin(heading)
-    ext = half_m * (abs(c) + abs(s))
-    r0 = max(0, int(math.ceil((map_h - (y + ext)) / res - 0.5)))
-    r1 = min(h_px - 1, int(math.floor((map_h - (y - ext)) / res - 0.5)))
-    new = 0
-    n_flood = 0
-    n_dam = 0
-    n_des = 0
+    r0, r1 = _row_range(x, y, c, s, half_m, res, map_h, h_px)
+    has_prev = not math.isnan(prev_x)
+    pc = 1.0
+    ps = 0.0
+    pr0 = 0
+    pr1 = -1
+    if has_prev:
+        pc = math.cos(prev_heading)
+        ps = math.sin(prev_heading)
+        pr0, pr1 = _row_range(prev_x, prev_y, pc, ps, half_m, res, map_h, h_px)
     for row in range(r0, r1 + 1):
-        dy = map_h - (row + 0.5) * res - y
-        lo, hi = _clip_interval(-1e30, 1e30, c, dy * s, half_m)
-        lo, hi = _clip_interval(lo, hi, s, -dy * c, half_m)
-        if lo > hi:
+        c0, c1 = _row_interval(row, x, y, c, s, half_m, res, map_h, w_px)
+        if c0 > c1:
             continue
-        c0 = max(0, int(math.ceil((x + lo) / res - 0.5)))
-        c1 = min(w_px - 1, int(math.floor((x + hi) / res - 0.5)))
-        for col in range(c0, c1 + 1):
-            if cov[row, col] == 0:
-                cov[row, col] = COVERED
-                new += 1
-                t = tgt[row, col]
-                if t != 0:
-                    n_flood += t & 1
-                    n_dam += (t >> 1) & 1
-                    n_des += (t >> 2) & 1
-    gains[0] += new
-    gains[1] += n_flood
-    gains[2] += n_dam
-    gains[3] += n_des
+        p0 = 0
+        p1 = -1
+        if has_prev and pr0 <= row <= pr1:
+            p0, p1 = _row_interval(row, prev_x, prev_y, pc, ps, half_m, res, map_h, w_px)
+        if p0 > p1 or p1 < c0 or p0 > c1:
+            _stamp_span(cov, tgt, row, c0, c1, gains)
+        else:
+            if c0 < p0:
+                _stamp_span(cov, tgt, row, c0, p0 - 1, gains)
+            if c1 > p1:
+                _stamp_span(cov, tgt, row, p1 + 1, c1, gains)
 
 
 @njit(cache=True)
@@ -129,6 +185,86 @@ def stamp_fleet(
     """Stamp the footprints of all drones of one env (``poses`` ``(N, 3)``) into ``cov``."""
     for d in range(poses.shape[0]):
         stamp_footprint(cov, tgt, poses[d, 0], poses[d, 1], poses[d, 2], half_m, res, gains)
+
+
+@njit(cache=True)
+def _step_env(
+    e: int,
+    poses: NDArray[np.float64],
+    actions: NDArray[np.int64],
+    cov: NDArray[np.uint8],
+    env_tile: NDArray[np.int64],
+    targets: NDArray[np.uint8],
+    t_phys: NDArray[np.int64],
+    traj: NDArray[np.float32],
+    sep_stats: NDArray[np.float64],
+    gains: NDArray[np.int64],
+    crash: NDArray[np.int64],
+    n_phys_max: int,
+    action_repeat: int,
+    speed: float,
+    yaw_rate: float,
+    dt: float,
+    half_m: float,
+    res: float,
+    min_sep: float,
+) -> None:
+    """One decision of env ``e`` (see :func:`step_batch`)."""
+    n_dr = poses.shape[1]
+    h_px = cov.shape[1]
+    w_px = cov.shape[2]
+    map_w = w_px * res
+    map_h = h_px * res
+    step = speed * dt
+    two_pi = 2.0 * math.pi
+    gains[e, :] = 0
+    crash[e] = CRASH_NONE
+    tile = env_tile[e]
+    for _ in range(action_repeat):
+        if t_phys[e] >= n_phys_max:
+            break
+        for d in range(n_dr):
+            ox = poses[e, d, 0]
+            oy = poses[e, d, 1]
+            oth = poses[e, d, 2]
+            nx = ox + step * math.cos(oth)
+            ny = oy + step * math.sin(oth)
+            th = oth + (1 - actions[e, d]) * yaw_rate * dt
+            if th >= math.pi:
+                th -= two_pi
+            elif th < -math.pi:
+                th += two_pi
+            poses[e, d, 0] = nx
+            poses[e, d, 1] = ny
+            poses[e, d, 2] = th
+            stamp_footprint(cov[e], targets[tile], nx, ny, th, half_m, res, gains[e],
+                            ox, oy, oth)
+        t_phys[e] += 1
+        t = t_phys[e]
+        for d in range(n_dr):
+            traj[e, t, d, 0] = poses[e, d, 0]
+            traj[e, t, d, 1] = poses[e, d, 1]
+            traj[e, t, d, 2] = poses[e, d, 2]
+        code = CRASH_NONE
+        for d in range(n_dr):
+            px = poses[e, d, 0]
+            py = poses[e, d, 1]
+            if px < 0.0 or px > map_w or py < 0.0 or py > map_h:
+                code = CRASH_BORDER
+        for i in range(n_dr):
+            for j in range(i + 1, n_dr):
+                dx = poses[e, i, 0] - poses[e, j, 0]
+                dy = poses[e, i, 1] - poses[e, j, 1]
+                dist = math.sqrt(dx * dx + dy * dy)
+                sep_stats[e, 0] += dist
+                sep_stats[e, 1] += 1.0
+                if dist < sep_stats[e, 2]:
+                    sep_stats[e, 2] = dist
+                if dist < min_sep and code == CRASH_NONE:
+                    code = CRASH_SEPARATION
+        if code != CRASH_NONE:
+            crash[e] = code
+            break
 
 
 @njit(cache=True)
@@ -182,58 +318,131 @@ def step_batch(
         res: Cell size, metres.
         min_sep: Minimum allowed pair distance, metres.
     """
-    n_env, n_dr, _ = poses.shape
-    h_px = cov.shape[1]
-    w_px = cov.shape[2]
-    map_w = w_px * res
-    map_h = h_px * res
-    step = speed * dt
-    two_pi = 2.0 * math.pi
-    for e in range(n_env):
-        gains[e, :] = 0
-        crash[e] = CRASH_NONE
-        tile = env_tile[e]
-        for _ in range(action_repeat):
-            if t_phys[e] >= n_phys_max:
-                break
-            for d in range(n_dr):
-                th = poses[e, d, 2]
-                poses[e, d, 0] += step * math.cos(th)
-                poses[e, d, 1] += step * math.sin(th)
-                th += (1 - actions[e, d]) * yaw_rate * dt
-                if th >= math.pi:
-                    th -= two_pi
-                elif th < -math.pi:
-                    th += two_pi
-                poses[e, d, 2] = th
-                stamp_footprint(cov[e], targets[tile], poses[e, d, 0], poses[e, d, 1], th,
-                                half_m, res, gains[e])
-            t_phys[e] += 1
-            t = t_phys[e]
-            for d in range(n_dr):
-                traj[e, t, d, 0] = poses[e, d, 0]
-                traj[e, t, d, 1] = poses[e, d, 1]
-                traj[e, t, d, 2] = poses[e, d, 2]
-            code = CRASH_NONE
-            for d in range(n_dr):
-                px = poses[e, d, 0]
-                py = poses[e, d, 1]
-                if px < 0.0 or px > map_w or py < 0.0 or py > map_h:
-                    code = CRASH_BORDER
-            for i in range(n_dr):
-                for j in range(i + 1, n_dr):
-                    dx = poses[e, i, 0] - poses[e, j, 0]
-                    dy = poses[e, i, 1] - poses[e, j, 1]
-                    dist = math.sqrt(dx * dx + dy * dy)
-                    sep_stats[e, 0] += dist
-                    sep_stats[e, 1] += 1.0
-                    if dist < sep_stats[e, 2]:
-                        sep_stats[e, 2] = dist
-                    if dist < min_sep and code == CRASH_NONE:
-                        code = CRASH_SEPARATION
-            if code != CRASH_NONE:
-                crash[e] = code
-                break
+    for e in range(poses.shape[0]):
+        _step_env(e, poses, actions, cov, env_tile, targets, t_phys, traj, sep_stats, gains, crash,
+                  n_phys_max, action_repeat, speed, yaw_rate, dt, half_m, res, min_sep)
+
+
+@njit(cache=True)
+def _crop_frame(x: float, y: float, c: float, s: float, step_m: float, res: float, map_h: float,
+                p: int) -> tuple[float, float, float, float, float, float]:
+    """Affine map of crop pixel ``(i, j)`` to fractional grid ``(row, col)``.
+
+    Returns ``(row0, col0, drow_i, dcol_i, drow_j, dcol_j)`` with ``row = row0 + i·drow_i +
+    j·drow_j`` (likewise ``col``), derived from ``col = (x + f c + u s)/res`` and ``row = (map_h
+    − y − f s + u c)/res``, ``f = (P/2 − i − ½)·step``, ``u = (j + ½ − P/2)·step``.
+    """
+    k = step_m / res
+    a = (0.5 * p - 0.5) * k
+    col0 = x / res + a * c - a * s
+    row0 = (map_h - y) / res - a * s - a * c
+    return row0, col0, k * s, -k * c, k * c, k * s
+
+
+@njit(cache=True)
+def _inside(row0: float, col0: float, dri: float, dci: float, drj: float, dcj: float, p: int,
+            h_px: int, w_px: int) -> bool:
+    """Whether every sample of the crop falls inside the grid (checked at the four corners;
+    the sample set is convex)."""
+    q = p - 1
+    for ci in (0, q):
+        for cj in (0, q):
+            r = row0 + ci * dri + cj * drj
+            cl = col0 + ci * dci + cj * dcj
+            # The margin keeps the loop's differently rounded sums strictly inside.
+            if not (r >= 1e-6 and r < h_px - 1e-6 and cl >= 1e-6 and cl < w_px - 1e-6):
+                return False
+    return True
+
+
+@njit(cache=True)
+def _crop_layers(lay: NDArray[np.uint8], frame: tuple[float, float, float, float, float, float],
+                 o0: NDArray[np.uint8], o1: NDArray[np.uint8], o2: NDArray[np.uint8]) -> None:
+    row0, col0, dri, dci, drj, dcj = frame
+    h_px, w_px = lay.shape[0], lay.shape[1]
+    p = o0.shape[0]
+    if _inside(row0, col0, dri, dci, drj, dcj, p, h_px, w_px):
+        for i in range(p):
+            ri = row0 + i * dri
+            ci = col0 + i * dci
+            for j in range(p):
+                r = int(ri + j * drj)
+                cc = int(ci + j * dcj)
+                o0[i, j] = lay[r, cc, 0]
+                o1[i, j] = lay[r, cc, 1]
+                o2[i, j] = lay[r, cc, 2]
+        return
+    for i in range(p):
+        ri = row0 + i * dri
+        ci = col0 + i * dci
+        for j in range(p):
+            rf = ri + j * drj
+            cf = ci + j * dcj
+            if rf >= 0.0 and rf < h_px and cf >= 0.0 and cf < w_px:
+                r = int(rf)
+                cc = int(cf)
+                o0[i, j] = lay[r, cc, 0]
+                o1[i, j] = lay[r, cc, 1]
+                o2[i, j] = lay[r, cc, 2]
+            else:
+                o0[i, j] = 0
+                o1[i, j] = 0
+                o2[i, j] = 0
+
+
+@njit(cache=True)
+def _crop_coverage(grid: NDArray[np.uint8],
+                   frame: tuple[float, float, float, float, float, float],
+                   o3: NDArray[np.uint8]) -> None:
+    row0, col0, dri, dci, drj, dcj = frame
+    h_px, w_px = grid.shape
+    p = o3.shape[0]
+    if _inside(row0, col0, dri, dci, drj, dcj, p, h_px, w_px):
+        for i in range(p):
+            ri = row0 + i * dri
+            ci = col0 + i * dci
+            for j in range(p):
+                o3[i, j] = grid[int(ri + j * drj), int(ci + j * dcj)]
+        return
+    for i in range(p):
+        ri = row0 + i * dri
+        ci = col0 + i * dci
+        for j in range(p):
+            rf = ri + j * drj
+            cf = ci + j * dcj
+            if rf >= 0.0 and rf < h_px and cf >= 0.0 and cf < w_px:
+                o3[i, j] = grid[int(rf), int(cf)]
+            else:
+                o3[i, j] = COVERED
+
+
+@njit(cache=True)
+def _render_env(
+    e: int,
+    m: int,
+    poses: NDArray[np.float64],
+    cov: NDArray[np.uint8],
+    env_tile: NDArray[np.int64],
+    layers: NDArray[np.uint8],
+    layer_step_m: float,
+    cov_step_m: float,
+    res: float,
+    out: NDArray[np.uint8],
+) -> None:
+    """Render env ``e`` into ``out[m]`` (see :func:`render_batch`)."""
+    map_h = cov.shape[1] * res
+    p = out.shape[2]
+    lay = layers[env_tile[e]]
+    grid = cov[e]
+    for d in range(poses.shape[1]):
+        x = poses[e, d, 0]
+        y = poses[e, d, 1]
+        c = math.cos(poses[e, d, 2])
+        s = math.sin(poses[e, d, 2])
+        frame = _crop_frame(x, y, c, s, layer_step_m, res, map_h, p)
+        _crop_layers(lay, frame, out[m, 4 * d], out[m, 4 * d + 1], out[m, 4 * d + 2])
+        frame = _crop_frame(x, y, c, s, cov_step_m, res, map_h, p)
+        _crop_coverage(grid, frame, out[m, 4 * d + 3])
 
 
 @njit(cache=True)
@@ -270,56 +479,45 @@ def render_batch(
         res: Cell size of the grids, metres.
         out: ``(M, 4N, P, P)`` uint8, written.
     """
-    n_dr = poses.shape[1]
-    h_px = cov.shape[1]
-    w_px = cov.shape[2]
-    map_h = h_px * res
-    p = out.shape[2]
-    half_p = 0.5 * p
     for m in range(env_idx.shape[0]):
-        e = env_idx[m]
-        lay = layers[env_tile[e]]
-        grid = cov[e]
-        for d in range(n_dr):
-            x = poses[e, d, 0]
-            y = poses[e, d, 1]
-            c = math.cos(poses[e, d, 2])
-            s = math.sin(poses[e, d, 2])
-            # Layer channels. Fractional grid coordinates are affine in (i, j):
-            # col = (x + f c + u s) / res, row = (map_h - y - f s + u c) / res.
-            k = layer_step_m / res
-            col0 = x / res + (half_p - 0.5) * k * c + (0.5 - half_p) * k * s
-            row0 = (map_h - y) / res - (half_p - 0.5) * k * s + (0.5 - half_p) * k * c
-            for i in range(p):
-                col_i = col0 - i * k * c
-                row_i = row0 + i * k * s
-                for j in range(p):
-                    cf = col_i + j * k * s
-                    rf = row_i + j * k * c
-                    if cf >= 0.0 and cf < w_px and rf >= 0.0 and rf < h_px:
-                        r = int(rf)
-                        cc = int(cf)
-                        out[m, 4 * d, i, j] = lay[r, cc, 0]
-                        out[m, 4 * d + 1, i, j] = lay[r, cc, 1]
-                        out[m, 4 * d + 2, i, j] = lay[r, cc, 2]
-                    else:
-                        out[m, 4 * d, i, j] = 0
-                        out[m, 4 * d + 1, i, j] = 0
-                        out[m, 4 * d + 2, i, j] = 0
-            # Coverage channel over the wider window.
-            k = cov_step_m / res
-            col0 = x / res + (half_p - 0.5) * k * c + (0.5 - half_p) * k * s
-            row0 = (map_h - y) / res - (half_p - 0.5) * k * s + (0.5 - half_p) * k * c
-            for i in range(p):
-                col_i = col0 - i * k * c
-                row_i = row0 + i * k * s
-                for j in range(p):
-                    cf = col_i + j * k * s
-                    rf = row_i + j * k * c
-                    if cf >= 0.0 and cf < w_px and rf >= 0.0 and rf < h_px:
-                        out[m, 4 * d + 3, i, j] = grid[int(rf), int(cf)]
-                    else:
-                        out[m, 4 * d + 3, i, j] = COVERED
+        _render_env(env_idx[m], m, poses, cov, env_tile, layers, layer_step_m, cov_step_m, res,
+                    out)
+
+
+@njit(cache=True)
+def step_render_batch(
+    poses: NDArray[np.float64],
+    actions: NDArray[np.int64],
+    cov: NDArray[np.uint8],
+    env_tile: NDArray[np.int64],
+    targets: NDArray[np.uint8],
+    t_phys: NDArray[np.int64],
+    traj: NDArray[np.float32],
+    sep_stats: NDArray[np.float64],
+    gains: NDArray[np.int64],
+    crash: NDArray[np.int64],
+    n_phys_max: int,
+    action_repeat: int,
+    speed: float,
+    yaw_rate: float,
+    dt: float,
+    half_m: float,
+    res: float,
+    min_sep: float,
+    layers: NDArray[np.uint8],
+    layer_step_m: float,
+    cov_step_m: float,
+    out: NDArray[np.uint8],
+) -> None:
+    """:func:`step_batch` then :func:`render_batch` of every env, env by env.
+
+    Rendering an env right after stepping it reuses its coverage grid while it is in cache.
+    ``out`` is ``(E, 4N, P, P)``; the other arguments are those of the two kernels.
+    """
+    for e in range(poses.shape[0]):
+        _step_env(e, poses, actions, cov, env_tile, targets, t_phys, traj, sep_stats, gains, crash,
+                  n_phys_max, action_repeat, speed, yaw_rate, dt, half_m, res, min_sep)
+        _render_env(e, e, poses, cov, env_tile, layers, layer_step_m, cov_step_m, res, out)
 
 
 def target_codes(

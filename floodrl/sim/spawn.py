@@ -119,7 +119,8 @@ def gaussian_formation(rng: np.random.Generator, n_drones: int, map_w: float, ma
     poses = np.empty((n_drones, 3), dtype=np.float64)
     for _ in range(_MAX_DRAWS):
         lateral = ideal + rng.normal(0.0, 1.0, n_drones) * spawn.sigma_lateral_m
-        depth = spawn.formation_depth_m + rng.normal(0.0, 1.0, n_drones) * spawn.sigma_longitudinal_m
+        depth = (spawn.formation_depth_m
+                 + rng.normal(0.0, 1.0, n_drones) * spawn.sigma_longitudinal_m)
         lateral = np.clip(lateral, 0.0, length)
         depth = np.clip(depth, 0.0, depth_max)
         for d in range(n_drones):

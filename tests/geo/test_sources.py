@@ -76,3 +76,12 @@ def test_real_emsr517_aoi15() -> None:
     assert product.points["grade"].value_counts().to_dict() == {1: 2791, 2: 687, 3: 336}
     assert abs(product.aoi.area.sum() / 1e6 - 60.4) < 0.5
     assert len(product.flood) == 77
+
+
+def test_points_outside_aoi_are_warned_and_dropped(
+    tiny_aoi: dict[str, Path], caplog: pytest.LogCaptureFixture
+) -> None:
+    with caplog.at_level("WARNING", logger="floodrl.geo.sources"):
+        product = read_ems_product(tiny_aoi["ems"], CRS)
+    assert "1 damage points outside the AOI dropped" in caplog.text
+    assert product.n_points_raw == 7

@@ -1,0 +1,249 @@
+"""The Lawnmower baseline: a boustrophedon flown with the env's own discrete actions.
+
+No sensory feedback: the planner reads only the GNSS pose in ``observation["vector"]`` (per drone
+``x/map_w, y/map_h, sin θ, cos θ``; x east, y north, θ counter-clockwise from east) and emits
+``MultiDiscrete`` actions (0 = left/counter-clockwise, 1 = straight, 2 = right/clockwise), so it
+lives in exactly the physics of :class:`~floodrl.sim.env.FleetCoverageEnv`.
+
+Plan, made at the first decision of an episode:
+
+1. *Sweep direction*: the cardinal direction nearest the fleet's mean heading (the entry heading
+   of a ``gaussian_formation`` spawn). Lanes run along it.
+2. *Strips*: the map is cut across the sweep direction into N equal strips; drones take them in
+   the order of their lateral position. In its strip a drone owns lanes one footprint apart,
+   starting half a footprint inside the strip's edge.
+3. Each drone first flies to the lane of its strip nearest to its spawn, then sweeps its lanes
+   towards the side of the strip with more of them, and back: at the far end of a lane it makes
+   a U-turn at the minimum radius (full yaw rate) as late as keeps the turn's apex half a
+   footprint inside the map.
+
+Lane tracking is a one-decision look-ahead controller: of the three actions it takes the one whose
+predicted pose after the decision (the env's Euler step, ``action_repeat`` steps) best matches a
+desired heading, the lane direction bent towards the lane by ``atan(cross_track / lookahead)``.
+
+Designed for formation entries: with ``uniform_sector`` spawns (drones entering from different
+edges) it still flies its lanes but it does not guarantee separation.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from floodrl.config import Fleet, Sensor
+
+_TRACK = 0
+_TURN = 1
+
+
+@dataclass
+class _DronePlan:
+    lanes: list[float]  # lateral coordinates of the strip's lanes, ascending
+    lane: int = 0  # index of the current lane
+    step: int = 1  # +1 / -1: which way along ``lanes`` the next U-turn goes
+    target: float = 0.0  # lateral coordinate being tracked
+    direction: float = 1.0  # +1 along the sweep axis, -1 against it
+    phase: int = _TRACK
+    turn_action: int = 1
+
+
+@dataclass
+class _EnvPlan:
+    axis: int  # 0 east, 1 north, 2 west, 3 south
+    drones: list[_DronePlan] = field(default_factory=list)
+    last_xy: NDArray[np.float64] | None = None
+
+
+class LawnmowerPlanner:
+    """SB3-policy-like boustrophedon controller (see the module docstring).
+
+    Args:
+        fleet: Fleet parameters (speed, yaw rate, dt, action repeat, N).
+        sensor: Sensor footprint; lanes are ``sensor.footprint_m`` apart.
+        map_size_m: Map edge in metres (square), or ``(map_w, map_h)``.
+        lookahead_m: Distance over which a cross-track error is corrected.
+
+    Raises:
+        ValueError: On a non-positive map size or footprint.
+    """
+
+    def __init__(self, fleet: Fleet, sensor: Sensor, map_size_m: float | tuple[float, float],
+                 lookahead_m: float = 60.0) -> None:
+        if isinstance(map_size_m, tuple):
+            self.map_w, self.map_h = float(map_size_m[0]), float(map_size_m[1])
+        else:
+            self.map_w = self.map_h = float(map_size_m)
+        if not (self.map_w > 0 and self.map_h > 0):
+            raise ValueError(f"map_size_m={map_size_m}: must be > 0")
+        if sensor.footprint_m <= 0:
+            raise ValueError(f"sensor.footprint_m={sensor.footprint_m}: must be > 0")
+        self.n = int(fleet.n_drones)
+        self.speed = float(fleet.speed_mps)
+        self.omega = math.radians(fleet.yaw_rate_dps)
+        self.dt = float(fleet.dt_s)
+        self.k = int(fleet.action_repeat)
+        self.footprint = float(sensor.footprint_m)
+        self.radius = self.speed / self.omega
+        self.lookahead = float(lookahead_m)
+        self._plans: list[_EnvPlan | None] = []
+
+    # ---- SB3-like API -------------------------------------------------------------------------
+    def predict(self, observation: dict[str, np.ndarray], state: Any = None,
+                episode_start: np.ndarray | None = None,
+                deterministic: bool = True) -> tuple[np.ndarray, None]:
+        """Actions for one observation (vector ``(4N,)`` → ``(N,)``) or a batch (``(E, 4N)`` →
+        ``(E, N)``), int64. Re-plans env ``i`` when ``episode_start[i]`` is true or its pose jumped
+        (a reset the caller did not flag)."""
+        vec = np.asarray(observation["vector"], dtype=np.float64)
+        single = vec.ndim == 1
+        if vec.ndim not in (1, 2) or vec.shape[-1] != 4 * self.n:
+            raise ValueError(f"observation['vector']: expected {4 * self.n} values per env, "
+                             f"got shape {vec.shape}")
+        vec = vec.reshape(1, -1) if single else vec
+        n_env = vec.shape[0]
+        if len(self._plans) != n_env:
+            self._plans = [None] * n_env
+        starts = (np.zeros(n_env, bool) if episode_start is None
+                  else np.asarray(episode_start, bool).reshape(n_env))
+        actions = np.ones((n_env, self.n), np.int64)
+        for e in range(n_env):
+            v = vec[e].reshape(self.n, 4)
+            x = v[:, 0] * self.map_w
+            y = v[:, 1] * self.map_h
+            th = np.arctan2(v[:, 2], v[:, 3])
+            plan = self._plans[e]
+            xy = np.stack([x, y], axis=1)
+            if plan is None or starts[e] or self._jumped(plan, xy):
+                plan = self._make_plan(x, y, th)
+                self._plans[e] = plan
+            plan.last_xy = xy
+            for d in range(self.n):
+                actions[e, d] = self._act(plan, plan.drones[d], x[d], y[d], th[d])
+        return (actions[0] if single else actions), None
+
+    def reset(self) -> None:
+        """Forget every plan."""
+        self._plans = []
+
+    # ---- planning -----------------------------------------------------------------------------
+    def _jumped(self, plan: _EnvPlan, xy: NDArray[np.float64]) -> bool:
+        if plan.last_xy is None:
+            return False
+        step = self.speed * self.dt * self.k
+        return bool((np.linalg.norm(xy - plan.last_xy, axis=1) > 2.0 * step + 1.0).any())
+
+    def _frame(self, axis: int) -> tuple[float, float, float, float, float, float]:
+        """Sweep axis ``a``, lateral axis ``b`` (a turned left) and their extents."""
+        ax, ay = [(1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0)][axis]
+        bx, by = -ay, ax
+        len_s = self.map_w if ax != 0 else self.map_h
+        len_l = self.map_h if ax != 0 else self.map_w
+        return ax, ay, bx, by, len_s, len_l
+
+    def _to_frame(self, axis: int, x: float, y: float) -> tuple[float, float]:
+        ax, ay, bx, by, _, _ = self._frame(axis)
+        ox = self.map_w if (ax < 0 or bx < 0) else 0.0
+        oy = self.map_h if (ay < 0 or by < 0) else 0.0
+        return (x - ox) * ax + (y - oy) * ay, (x - ox) * bx + (y - oy) * by
+
+    def _make_plan(self, x: NDArray[np.float64], y: NDArray[np.float64],
+                   th: NDArray[np.float64]) -> _EnvPlan:
+        mean = math.atan2(float(np.sin(th).sum()), float(np.cos(th).sum()))
+        axis = int(round(mean / (0.5 * math.pi))) % 4
+        _, _, _, _, _, len_l = self._frame(axis)
+        lateral = np.array([self._to_frame(axis, float(x[d]), float(y[d]))[1]
+                            for d in range(self.n)])
+        order = np.argsort(lateral, kind="stable")
+        width = len_l / self.n
+        plan = _EnvPlan(axis=axis, drones=[_DronePlan(lanes=[0.0]) for _ in range(self.n)])
+        margin = min(0.5 * self.footprint, 0.25 * len_l)
+        for rank, d in enumerate(order):
+            lo = rank * width
+            n_lanes = max(1, math.ceil(width / self.footprint - 1e-9))
+            lanes = [min(max(lo + 0.5 * self.footprint + j * self.footprint, margin),
+                         len_l - margin) for j in range(n_lanes)]
+            start = int(np.argmin([abs(lane - lateral[d]) for lane in lanes]))
+            above, below = n_lanes - 1 - start, start
+            plan.drones[d] = _DronePlan(lanes=lanes, lane=start, step=1 if above >= below else -1,
+                                        target=lanes[start])
+        for d in range(self.n):
+            s_heading = th[d] - axis * 0.5 * math.pi
+            plan.drones[d].direction = 1.0 if math.cos(s_heading) >= 0 else -1.0
+        return plan
+
+    # ---- control ------------------------------------------------------------------------------
+    def _predict_pose(self, x: float, y: float, th: float, action: int) -> tuple[float, float,
+                                                                                 float]:
+        omega = (1 - action) * self.omega
+        step = self.speed * self.dt
+        for _ in range(self.k):
+            x += step * math.cos(th)
+            y += step * math.sin(th)
+            th += omega * self.dt
+        return x, y, th
+
+    def _next_lane(self, axis: int, drone: _DronePlan) -> None:
+        """Advance to the next lane, sweeping the strip back and forth."""
+        n_lanes = len(drone.lanes)
+        if n_lanes == 1:
+            # A lone lane: U-turn towards the map centre and come back next time.
+            _, _, _, _, _, len_l = self._frame(axis)
+            home = drone.lanes[0]
+            if abs(drone.target - home) > 1e-6:
+                drone.target = home
+            else:
+                toward = 1.0 if home < 0.5 * len_l else -1.0
+                drone.target = home + toward * 2.0 * self.radius
+            return
+        nxt = drone.lane + drone.step
+        if not 0 <= nxt < n_lanes:
+            drone.step = -drone.step
+            nxt = drone.lane + drone.step
+        drone.lane = nxt
+        drone.target = drone.lanes[nxt]
+
+    def _lane_heading(self, axis: int, direction: float) -> float:
+        return axis * 0.5 * math.pi + (0.0 if direction > 0 else math.pi)
+
+    def _act(self, plan: _EnvPlan, drone: _DronePlan, x: float, y: float, th: float) -> int:
+        axis = plan.axis
+        _, _, _, _, len_s, _ = self._frame(axis)
+        s, lat = self._to_frame(axis, x, y)
+        lane_l = drone.target
+        if drone.phase == _TRACK:
+            remaining = (len_s - s) if drone.direction > 0 else s
+            apex_margin = max(0.5 * self.footprint, 2.0 * self.speed * self.dt * self.k)
+            along = math.cos(th - self._lane_heading(axis, drone.direction))
+            # Turn when the U-turn started at the end of this decision would still keep its apex
+            # ``apex_margin`` inside the map but the one after would not.
+            step = self.speed * self.dt * self.k
+            if along > 0.9 and remaining - step < self.radius + apex_margin:
+                self._next_lane(axis, drone)
+                delta_l = drone.target - lane_l
+                drone.turn_action = 0 if drone.direction * delta_l > 0 else 2
+                drone.direction = -drone.direction
+                drone.phase = _TURN
+        if drone.phase == _TURN:
+            err = _wrap(self._lane_heading(axis, drone.direction) - th)
+            if abs(err) > math.radians(40.0):
+                return drone.turn_action
+            drone.phase = _TRACK
+        lane_l = drone.target
+        best, best_cost = 1, math.inf
+        for action in (1, 0, 2):
+            px, py, pth = self._predict_pose(x, y, th, action)
+            _, plat = self._to_frame(axis, px, py)
+            cross = drone.direction * (plat - lane_l)  # > 0: left of the travel direction
+            desired = self._lane_heading(axis, drone.direction) - math.atan(cross / self.lookahead)
+            cost = abs(_wrap(pth - desired))
+            if cost < best_cost - 1e-9:
+                best, best_cost = action, cost
+        return best
+
+
+def _wrap(angle: float) -> float:
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi

@@ -1,0 +1,160 @@
+"""Many copies of the fleet env stepped in one process, as a Stable-Baselines3 ``VecEnv``.
+
+All copies share one :class:`~floodrl.sim.env.FleetSimulator`; one ``step`` is one Numba call
+for the physics and stamping of every copy plus one for the observations, so no observation is
+pickled through a pipe. The conventions, observation and reward are those of
+:class:`~floodrl.sim.env.FleetCoverageEnv`; copy ``i`` with seed ``s + i`` plays exactly the
+episodes of a ``FleetCoverageEnv`` reset with ``seed=s + i`` and then without a seed.
+
+SB3 conventions: auto-reset (the returned observation of a finished copy is the first of its
+next episode), ``infos[i]["terminal_observation"]``, ``infos[i]["TimeLimit.truncated"]``,
+``infos[i]["metrics"]`` (the dict of :meth:`FleetSimulator.metrics`) and ``infos[i]["episode"] =
+{"r", "l", "t"}`` (return, decisions, seconds since construction) at the end of an episode.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.utils import seeding
+from numpy.typing import NDArray
+from stable_baselines3.common.vec_env import VecEnv
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvStepReturn
+
+from floodrl.config import Fleet, Observation, Reward, Sensor, Spawn
+from floodrl.sim.env import (
+    DEFAULT_FLEET,
+    DEFAULT_OBSERVATION,
+    DEFAULT_REWARD,
+    DEFAULT_SENSOR,
+    DEFAULT_SPAWN,
+    FleetSimulator,
+)
+from floodrl.tile import Tile
+
+
+class BatchedFleetVecEnv(VecEnv):
+    """``n_envs`` fleet envs stepped together.
+
+    Args:
+        tiles: Tiles of one shape and resolution; each episode of each copy draws one.
+        n_envs: Number of copies.
+        fleet: Fleet parameters.
+        sensor: Sensor parameters.
+        observation: Observation parameters.
+        reward: Reward weights.
+        spawn: Spawn parameters.
+        spawn_mode: ``uniform_sector`` or ``gaussian_formation``.
+        seed: Copy ``i`` is seeded with ``seed + i``; None draws fresh entropy.
+
+    Raises:
+        ValueError: On the bad inputs :class:`~floodrl.sim.env.FleetCoverageEnv` rejects.
+
+    Options (``set_options``) understood at the next ``reset()``: ``tile_index``, ``poses``.
+    """
+
+    def __init__(self, tiles: Sequence[Tile], n_envs: int, fleet: Fleet = DEFAULT_FLEET,
+                 sensor: Sensor = DEFAULT_SENSOR, observation: Observation = DEFAULT_OBSERVATION,
+                 reward: Reward = DEFAULT_REWARD, spawn: Spawn = DEFAULT_SPAWN,
+                 spawn_mode: str = "uniform_sector", seed: int | None = None) -> None:
+        self.sim = FleetSimulator(tiles, n_envs, fleet, sensor, observation, reward, spawn,
+                                  spawn_mode)
+        self.render_mode: str | None = None
+        super().__init__(n_envs, self.sim.observation_space(), self.sim.action_space())
+        self._rngs = [seeding.np_random(None if seed is None else seed + i)[0]
+                      for i in range(n_envs)]
+        self._actions = np.zeros((n_envs, self.sim.n_drones), np.int64)
+        self._returns = np.zeros(n_envs, np.float64)
+        self._t0 = time.time()
+        self._started = False
+
+    # ---- VecEnv API ---------------------------------------------------------------------------
+    def reset(self) -> dict[str, NDArray[Any]]:
+        """Reset every copy (using seeds from ``seed()`` and options from ``set_options()``)."""
+        for i in range(self.num_envs):
+            if self._seeds[i] is not None:
+                self._rngs[i] = seeding.np_random(self._seeds[i])[0]
+            opts = self._options[i] or {}
+            self.sim.reset_env(i, self._rngs[i], opts.get("tile_index"), opts.get("poses"))
+            tile = int(self.sim.env_tile[i])
+            self.reset_infos[i] = {"tile_id": self.sim.tiles[tile].tile_id, "tile_index": tile}
+        self._reset_seeds()
+        self._reset_options()
+        self._returns[:] = 0.0
+        self._started = True
+        return self.sim.new_obs(self.sim.all_envs)
+
+    def step_async(self, actions: np.ndarray) -> None:
+        """Store ``actions`` ``(n_envs, N)`` for :meth:`step_wait`."""
+        act = np.asarray(actions)
+        if act.shape != self._actions.shape:
+            act = act.reshape(self._actions.shape)
+        self._actions[:] = act
+
+    def step_wait(self) -> VecEnvStepReturn:
+        """Step every copy one decision; finished copies are reset at once."""
+        if not self._started:
+            raise RuntimeError("BatchedFleetVecEnv.step: call reset() first")
+        obs = self.sim.empty_obs(self.num_envs)
+        rewards, terminated, truncated = self.sim.step(self._actions, obs["image"],
+                                                       obs["vector"])
+        self._returns += rewards
+        dones = terminated | truncated
+        infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
+        done_idx = np.flatnonzero(dones).astype(np.int64)
+        if done_idx.size:
+            for i in done_idx:
+                info = infos[i]
+                info["terminal_observation"] = {"image": obs["image"][i].copy(),
+                                                "vector": obs["vector"][i].copy()}
+                info["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
+                info["metrics"] = self.sim.metrics(int(i))
+                info["episode"] = {"r": float(self._returns[i]),
+                                   "l": int(self.sim.decision[i]),
+                                   "t": round(time.time() - self._t0, 6)}
+                self._returns[i] = 0.0
+                self.sim.reset_env(int(i), self._rngs[i])
+            first = self.sim.new_obs(done_idx)
+            obs["image"][done_idx] = first["image"]
+            obs["vector"][done_idx] = first["vector"]
+        return obs, rewards.astype(np.float32), dones, infos
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        """Attributes are shared by all copies: ``[getattr(self, attr_name)] * len(indices)``."""
+        value = getattr(self, attr_name)
+        return [value for _ in self._get_indices(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        """Set a shared attribute (all copies at once)."""
+        setattr(self, attr_name, value)
+
+    def env_method(self, method_name: str, *method_args: Any, indices: VecEnvIndices = None,
+                   **method_kwargs: Any) -> list[Any]:
+        """Per-copy methods: ``render`` (RGB picture), ``trajectory``, ``metrics``."""
+        methods = {"render": self.sim.render_rgb, "trajectory": self.sim.trajectory,
+                   "metrics": self.sim.metrics}
+        if method_name not in methods:
+            raise AttributeError(f"BatchedFleetVecEnv has no per-env method {method_name!r}")
+        return [methods[method_name](int(i), *method_args, **method_kwargs)
+                for i in self._get_indices(indices)]
+
+    def env_is_wrapped(self, wrapper_class: type[gym.Wrapper],
+                       indices: VecEnvIndices = None) -> list[bool]:
+        """No copy is wrapped."""
+        return [False for _ in self._get_indices(indices)]
+
+    def get_images(self) -> Sequence[np.ndarray | None]:
+        """RGB pictures of every copy."""
+        return [self.sim.render_rgb(i) for i in range(self.num_envs)]
+
+    # ---- extras -------------------------------------------------------------------------------
+    def trajectory(self, index: int) -> NDArray[np.float32]:
+        """``(n_physics_steps + 1, N, 3)`` poses of copy ``index``'s current episode."""
+        return self.sim.trajectory(index)

@@ -1,0 +1,86 @@
+"""Numba kernels: footprint rasterisation against a brute-force inside test, crop sampling."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from floodrl.sim import kernels
+
+RES = 2.0
+H = W = 200  # 400 m grid
+
+
+def _brute(x: float, y: float, th: float, half: float) -> np.ndarray:
+    cols = (np.arange(W) + 0.5) * RES
+    rows = H * RES - (np.arange(H) + 0.5) * RES
+    dx = cols[None, :] - x
+    dy = rows[:, None] - y
+    along = dx * math.cos(th) + dy * math.sin(th)
+    side = dx * math.sin(th) - dy * math.cos(th)
+    return (np.abs(along) <= half) & (np.abs(side) <= half)
+
+
+def test_stamp_matches_inside_test() -> None:
+    rng = np.random.default_rng(0)
+    tgt = np.zeros((H, W), np.uint8)
+    for _ in range(40):
+        x, y = rng.uniform(-50, 450, 2)
+        th = rng.uniform(-math.pi, math.pi)
+        half = rng.uniform(5, 120)
+        cov = np.zeros((H, W), np.uint8)
+        gains = np.zeros(4, np.int64)
+        kernels.stamp_footprint(cov, tgt, x, y, th, half, RES, gains)
+        expected = _brute(x, y, th, half)
+        np.testing.assert_array_equal(cov > 0, expected)
+        assert gains[0] == expected.sum()
+
+
+def test_incremental_stamping_equals_full_stamps() -> None:
+    rng = np.random.default_rng(1)
+    tgt = rng.integers(0, 8, (H, W)).astype(np.uint8)
+    x, y, th = 200.0, 200.0, 0.3
+    full = np.zeros((H, W), np.uint8)
+    inc = np.zeros((H, W), np.uint8)
+    g_full = np.zeros(4, np.int64)
+    g_inc = np.zeros(4, np.int64)
+    kernels.stamp_footprint(full, tgt, x, y, th, 48.0, RES, g_full)
+    kernels.stamp_footprint(inc, tgt, x, y, th, 48.0, RES, g_inc)
+    for _ in range(300):
+        nx, ny = x + 5.0 * math.cos(th), y + 5.0 * math.sin(th)
+        nth = th + rng.choice([-1, 0, 1]) * math.radians(3.0)
+        kernels.stamp_footprint(full, tgt, nx, ny, nth, 48.0, RES, g_full)
+        kernels.stamp_footprint(inc, tgt, nx, ny, nth, 48.0, RES, g_inc, x, y, th)
+        x, y, th = nx, ny, nth
+        if not (20 < x < 380 and 20 < y < 380):
+            th += math.pi  # stay over the grid
+    np.testing.assert_array_equal(full, inc)
+    np.testing.assert_array_equal(g_full, g_inc)
+    assert g_full[0] == (full > 0).sum()
+    assert g_full[1] == ((full > 0) & (tgt & 1 > 0)).sum()
+    assert g_full[3] == ((full > 0) & (tgt & 4 > 0)).sum()
+
+
+def test_render_nearest_sampling() -> None:
+    # Heading north with the drone on a cell corner: the crop is a plain window of the grid.
+    layers = np.zeros((1, H, W, 3), np.uint8)
+    grid = np.arange(H * W, dtype=np.int64).reshape(H, W)
+    layers[0, :, :, 0] = grid % 251
+    layers[0, :, :, 1] = grid // W % 256
+    cov = np.zeros((1, H, W), np.uint8)
+    poses = np.array([[[200.0, 200.0, math.pi / 2]]])
+    out = np.zeros((1, 4, 16, 16), np.uint8)
+    kernels.render_batch(poses, np.array([0], np.int64), cov, np.zeros(1, np.int64), layers,
+                         2.0, 2.0, RES, out)
+    # Row 0 of the crop is 15 m ahead: grid row (400 - 215) / 2 = 92; column 0 is 15 m left.
+    np.testing.assert_array_equal(out[0, 0], layers[0, 92:108, 92:108, 0])
+    np.testing.assert_array_equal(out[0, 1], layers[0, 92:108, 92:108, 1])
+    assert (out[0, 3] == 0).all()
+
+
+def test_target_codes() -> None:
+    flood = np.array([[1, 0, 0, 0, 1]], np.uint8)
+    damage = np.array([[0, 1, 2, 3, 3]], np.uint8)
+    assert kernels.target_codes(flood, damage, 1).tolist() == [[1, 2, 2, 4, 5]]
+    assert kernels.target_codes(flood, damage, 2).tolist() == [[1, 0, 2, 4, 5]]
