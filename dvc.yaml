@@ -53,8 +53,162 @@ stages:
           cache: false
       - reports/figures/fig1_tile.png:
           cache: false
+  train:
+    cmd: python -m pipeline.train
+    deps:
+      - pipeline/train.py
+      - floodrl/experiment/train.py
+      - floodrl/experiment/evaluate.py
+      - floodrl/experiment/common.py
+      - floodrl/experiment/tracking.py
+      - floodrl/experiment/stats.py
+      - floodrl/policy/__init__.py
+      - floodrl/policy/extractors.py
+      - floodrl/sim/env.py
+      - floodrl/sim/kernels.py
+      - floodrl/sim/spawn.py
+      - floodrl/sim/vec_env.py
+      - floodrl/planners/lawnmower.py
+      - floodrl/geo/tiles.py
+      - floodrl/tile.py
+      - data/tiles/train.zarr
+      - data/tiles/val.zarr
+    params:
+      - data.scenario
+      - grid.tile_size_m
+      - grid.resolution_m
+      - fleet
+      - sensor
+      - observation
+      - reward
+      - spawn
+      - profile
+      - profiles
+      - policy
+      - ppo
+      - train
+    outs:
+      - models/agent.zip
+      - models/checkpoints:
+          persist: true            # a re-run after a kill resumes from here (fingerprinted)
+      - reports/train/history.csv:
+          cache: false
+      - reports/train/metrics.json:
+          cache: false
+      - reports/mlflow/train.json:
+          cache: false
+  evaluate:
+    cmd: python -m pipeline.evaluate
+    deps:
+      - pipeline/evaluate.py
+      - floodrl/experiment/evaluate.py
+      - floodrl/experiment/common.py
+      - floodrl/experiment/tracking.py
+      - floodrl/experiment/stats.py
+      - floodrl/policy/__init__.py
+      - floodrl/policy/extractors.py
+      - floodrl/sim/env.py
+      - floodrl/sim/kernels.py
+      - floodrl/sim/spawn.py
+      - floodrl/planners/lawnmower.py
+      - floodrl/geo/tiles.py
+      - floodrl/tile.py
+      - models/agent.zip
+      - data/tiles/test.zarr
+      - data/tiles/index.gpkg
+    params:
+      - data.scenario
+      - grid.tile_size_m
+      - grid.resolution_m
+      - fleet
+      - sensor
+      - observation
+      - reward
+      - spawn
+      - evaluate
+    outs:
+      - reports/eval/episodes.csv:
+          cache: false
+      - reports/eval/curves.npz
+      - reports/eval/discovery_curve.csv:
+          cache: false
+      - reports/metrics.json:
+          cache: false
+      - reports/mlflow/evaluate.json:
+          cache: false
+  figures:
+    cmd: python -m pipeline.figures
+    deps:
+      - pipeline/figures.py
+      - floodrl/experiment/figures.py
+      - floodrl/experiment/evaluate.py
+      - floodrl/experiment/common.py
+      - floodrl/experiment/tracking.py
+      - floodrl/experiment/stats.py
+      - floodrl/policy/__init__.py
+      - floodrl/policy/extractors.py
+      - floodrl/sim/env.py
+      - floodrl/sim/kernels.py
+      - floodrl/sim/spawn.py
+      - floodrl/sim/render.py
+      - floodrl/planners/lawnmower.py
+      - floodrl/geo/tiles.py
+      - floodrl/tile.py
+      - models/agent.zip
+      - data/tiles/test.zarr
+      - reports/eval/episodes.csv
+      - reports/eval/discovery_curve.csv
+    params:
+      - data.scenario
+      - grid.tile_size_m
+      - grid.resolution_m
+      - fleet
+      - sensor
+      - observation
+      - reward
+      - spawn
+      - evaluate
+      - figures
+    outs:
+      - reports/figures/fig1_layers.png:
+          cache: false
+      - reports/figures/fig2_observation.png:
+          cache: false
+      - reports/figures/fig3_spawns.png:
+          cache: false
+      - reports/figures/fig4_discovery_vs_coverage.png:
+          cache: false
+      - reports/figures/fig5_time_to_discovery.png:
+          cache: false
+      - reports/figures/fig6_trajectories.png:
+          cache: false
+      - reports/figures/episode.gif:
+          cache: false
+      - reports/mlflow/figures.json:
+          cache: false
 metrics:
   - reports/fusion_metrics.json
   - reports/tiles_metrics.json
+  - reports/train/metrics.json
+  - reports/metrics.json
 plots:
   - reports/figures/fig1_tile.png
+  - Time to discovery (test tiles):
+      template: linear
+      x: t_s
+      y:
+        reports/eval/discovery_curve.csv: [agent, lawnmower]
+      x_label: mission time (s)
+      y_label: damage discovered (fraction)
+  - Validation during training:
+      template: linear
+      x: step
+      y:
+        reports/train/history.csv: [discovery, coverage, crash_rate]
+      x_label: training decisions
+  - reports/figures/fig1_layers.png
+  - reports/figures/fig2_observation.png
+  - reports/figures/fig3_spawns.png
+  - reports/figures/fig4_discovery_vs_coverage.png
+  - reports/figures/fig5_time_to_discovery.png
+  - reports/figures/fig6_trajectories.png

@@ -34,14 +34,14 @@ fusion:
   fallback_size_m: 12.0          # square footprint for unmatched points
 tiles:
   min_aoi_fraction: 0.25
-  important_min_damage_px: 2000  # damage pixels (2 m) for a tile to count as important
+  important_min_damage_px: 1000  # damage pixels (2 m, i.e. 4,000 m² of footprint) for "important"
   split_seed: 7
   val:
-    important: 3
+    important: 2
     empty: 2
   test:
     important: 3
-    empty: 2
+    empty: 3
   figure_tile: null              # tile id for the Fig. 1 panel; null = the most damaged tile
 fleet:
   n_drones: 3

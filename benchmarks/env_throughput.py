@@ -6,8 +6,11 @@ Definitions:
   physics steps (its footprint stamped at each of them) and its four observation channels
   rendered. One env step of an N-drone fleet is N agent-steps (N = 3 here).
 * Rates are agent-steps per second of **CPU time of this process**, pinned to one core with every
-  thread pool (Numba, OpenCV, BLAS) at one thread, so other load on a shared machine does not
-  distort them; the wall-clock rate is printed beside it.
+  thread pool (Numba, OpenCV, BLAS) at one thread, so time other processes take on a shared
+  machine is not counted; the wall-clock rate is printed beside it. (Cache and SMT sharing with
+  other load still slows both implementations.)
+* The batched rate peaks at a few copies per process: each copy's 2 m coverage grid (250 KB) and
+  observation (110 KB) stop fitting in the core's L2 cache as copies are added (``--scaling``).
 
 Compared in the same run, on the same tiles and random actions (episodes auto-reset, resets
 included):
@@ -19,8 +22,8 @@ included):
    bounding-box window and NumPy mask arithmetic for the new cells, ``cv2.warpAffine`` (nearest)
    for the rotated crops.
 
-Usage: ``python benchmarks/env_throughput.py [--seconds 3] [--n-envs 16]``. The last line is
-``batched agent-steps/s: <N>``.
+Usage: ``python benchmarks/env_throughput.py [--seconds 3] [--n-envs 8] [--scaling]``.
+The last line is ``batched agent-steps/s: <N>``.
 """
 
 from __future__ import annotations
@@ -179,8 +182,10 @@ def measure(run: Callable[[], int], seconds: float) -> tuple[float, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=3.0, help="CPU seconds per measurement")
-    parser.add_argument("--n-envs", type=int, default=16, help="copies in the batched env")
+    parser.add_argument("--n-envs", type=int, default=8, help="copies in the batched env")
     parser.add_argument("--tiles", type=int, default=4, help="village tiles to cycle through")
+    parser.add_argument("--scaling", action="store_true",
+                        help="also measure the batched env with 1 to 32 copies")
     args = parser.parse_args()
 
     if hasattr(os, "sched_setaffinity"):
@@ -243,6 +248,20 @@ def main() -> None:
         rates[name] = cpu_rate
         print(f"{name:<26} {cpu_rate:>10,.0f} agent-steps/s CPU  ({wall_rate:,.0f} wall; "
               f"{cpu_rate / n:,.0f} env-steps/s)")
+    if args.scaling:
+        for n_envs in sorted({1, 4, 8, 16, 32} - {args.n_envs}):
+            scale_env = BatchedFleetVecEnv(tiles, n_envs, fleet, sensor, obs_cfg, reward, spawn,
+                                           seed=0)
+            scale_env.reset()
+
+            def run_scale(v: BatchedFleetVecEnv = scale_env, e: int = n_envs) -> int:
+                for _ in range(10):
+                    v.step(rng.integers(0, 3, (e, n)))
+                return 10 * e * n
+
+            cpu_rate, wall_rate = measure(run_scale, args.seconds / 2)
+            print(f"{f'  batched, {n_envs} envs':<26} {cpu_rate:>10,.0f} agent-steps/s CPU  "
+                  f"({wall_rate:,.0f} wall)")
     ref_rate = rates["reference (NumPy/OpenCV)"]
     batched = rates[f"batched, {args.n_envs} envs"]
     print(f"speed-up over the reference: single {rates['single env'] / ref_rate:.1f}x, "

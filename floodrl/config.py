@@ -177,10 +177,10 @@ class Tiles:
     """Tile selection and the stratified split."""
 
     min_aoi_fraction: float = 0.25
-    important_min_damage_px: int = 2000
+    important_min_damage_px: int = 1000
     split_seed: int = 7
-    val: SplitCounts = field(default_factory=SplitCounts)
-    test: SplitCounts = field(default_factory=SplitCounts)
+    val: SplitCounts = field(default_factory=lambda: SplitCounts(important=2, empty=2))
+    test: SplitCounts = field(default_factory=lambda: SplitCounts(important=3, empty=3))
     figure_tile: str | None = None
 
     def __post_init__(self) -> None:
@@ -703,6 +703,9 @@ class FixedPattern:
             ties where the training tiles hold no damage).
         search_res_m: Cell size of the grid the search scores coverage on, metres (the
             physics and the safety checks are exact whatever it is).
+        layout_offsets: Lane offsets of the Lawnmower layouts (orientation, offset, strip
+            assignment) scored first; the best one seeds the schedule search and is the
+            fallback plan. 0 skips that stage.
     """
 
     iterations: int = 40
@@ -715,8 +718,11 @@ class FixedPattern:
     separation_margin_m: float = 5.0
     coverage_weight: float = 0.05
     search_res_m: float = 8.0
+    layout_offsets: int = 5
 
     def __post_init__(self) -> None:
+        _require(self.layout_offsets >= 0, "baselines.fixed_pattern.layout_offsets",
+                 "must be >= 0")
         _require(self.coverage_weight >= 0, "baselines.fixed_pattern.coverage_weight",
                  "must be >= 0")
         _require(self.search_res_m > 0, "baselines.fixed_pattern.search_res_m", "must be > 0")
@@ -740,13 +746,18 @@ class PriorLawnmower:
         offsets: Lateral offsets of the lane set tried per orientation (spread over one swath).
         border_margin_m: A plan must keep this far inside the map, metres.
         separation_margin_m: ...and this far beyond ``fleet.min_separation_m`` between drones.
+        max_coverage_loss: A layout may cover at most this fraction of the tile less than the
+            plain Lawnmower flown from the same spawn.
     """
 
     offsets: int = 7
     border_margin_m: float = 5.0
     separation_margin_m: float = 5.0
+    max_coverage_loss: float = 0.03
 
     def __post_init__(self) -> None:
+        _require(0 <= self.max_coverage_loss <= 1, "baselines.prior_lawnmower.max_coverage_loss",
+                 "must be in [0, 1]")
         _require(self.offsets >= 1, "baselines.prior_lawnmower.offsets", "must be >= 1")
         _require(self.border_margin_m >= 0 and self.separation_margin_m >= 0,
                  "baselines.prior_lawnmower.*_margin_m", "must be >= 0")

@@ -145,6 +145,20 @@ def redact(url: str) -> str:
     return f"{scheme}://{credentials.split(':', 1)[0]}:***@{host}"
 
 
+def sqlalchemy_url(url: str) -> str:
+    """``url`` with a PostgreSQL driver SQLAlchemy can load.
+
+    SQLAlchemy 2.1 maps a bare ``postgresql://`` to psycopg 3; the project ships psycopg2
+    (``psycopg2-binary``), so a bare URL is pinned to it unless psycopg 3 is installed.
+    """
+    if url.startswith(("postgresql://", "postgres://")):
+        try:
+            import psycopg  # type: ignore[import-not-found]  # noqa: F401
+        except ImportError:
+            return "postgresql+psycopg2://" + url.split("://", 1)[1]
+    return url
+
+
 def make_storage(url: str, hpo: Hpo) -> optuna.storages.BaseStorage:
     """An Optuna storage for ``url``, with heartbeats and retry of trials whose worker died.
 
@@ -164,6 +178,7 @@ def make_storage(url: str, hpo: Hpo) -> optuna.storages.BaseStorage:
     if "://" not in url:
         raise HpoError(f"--storage {redact(url)}: expected sqlite:///…, postgresql://… or a "
                        "journal file ….log")
+    url = sqlalchemy_url(url)
     engine_kwargs: dict[str, Any]
     if url.startswith("sqlite:"):
         path = url[len("sqlite:///"):]
@@ -748,8 +763,12 @@ def run_hpo(params: Params, root: Path, hpo: Hpo | None = None, *, search: bool 
     Returns:
         ``{"front": [...], "selection": {...}}`` (selection only when ``select``).
     """
-    from floodrl.experiment.stages import lawnmower_factory, load_split, tile_classes
-    from floodrl.experiment.stages import TILE_INDEX
+    from floodrl.experiment.stages import (
+        TILE_INDEX,
+        lawnmower_factory,
+        load_split,
+        tile_classes,
+    )
     from floodrl.experiment.train import tiles_digest
 
     params = apply_profile(params)

@@ -70,6 +70,8 @@ FLOOD_RES_M = 10.0  # grid on which the flood extent is computed and polygonised
 STEP_M = 5.0  # vertex spacing of the generated centre lines
 CHANNEL_DEPTH_M = 1.2  # river water level below the valley-floor base
 SLOPE_LENGTH_M = 320.0  # e-folding length of the valley sides
+MAX_RELIEF_M = 240.0  # highest plateau above the valley floor (before roughness), metres
+AXIS_CAP_M = 3000.0  # distances from the valley axis are capped here (plateau beyond)
 DEM_DLAT = 1.0 / 3600.0  # Copernicus GLO-30 spacing between 50° and 60° N: 1″ × 1.5″
 DEM_DLON = 1.5 / 3600.0
 DEM_NODATA = -32768.0
@@ -207,11 +209,13 @@ class _Noise:
 
     def __call__(self, pts: Arr) -> Arr:
         """Field values at ``(N, 2)`` points (metres, EPSG:25832)."""
-        rel = np.asarray(pts, dtype=np.float64) - self.centre
-        out = np.zeros(len(rel))
+        rel_t = (np.asarray(pts, dtype=np.float64) - self.centre).T.copy()
+        out = np.zeros(rel_t.shape[1])
         for lam, amp, rot, values in self.octaves:
-            ij = (rel @ rot + self.radius) / lam + 1.5
-            out += amp * ndimage.map_coordinates(values, ij.T, order=3, mode="nearest",
+            # Lattice coordinates as a contiguous (2, N) array, as map_coordinates wants them.
+            ij = (rot.T / lam) @ rel_t
+            ij += self.radius / lam + 1.5
+            out += amp * ndimage.map_coordinates(values, ij, order=3, mode="nearest",
                                                  prefilter=False)
         return out
 
@@ -258,7 +262,10 @@ class _Terrain:
 
     def elevation(self, pts: Arr) -> Arr:
         """Surface height (water level over the channel) at ``(N, 2)`` points, metres."""
-        dv, _ = self.axis.tree.query(pts, workers=-1)
+        # Beyond AXIS_CAP_M the valley side has levelled out to the plateau (to < 1 mm), and a
+        # bounded query is much faster for far points.
+        dv, _ = self.axis.tree.query(pts, distance_upper_bound=AXIS_CAP_M, workers=-1)
+        dv = np.minimum(dv, AXIS_CAP_M)
         wf = _floor_half_width(self.width_field, pts)
         u = np.maximum(dv - wf, 0.0)
         ter = 0.5 + 0.5 * np.clip(self.terrace(pts) / 1.5, -1.0, 1.0)
@@ -476,7 +483,7 @@ def _floor_half_width(field: _Noise, pts: Arr) -> Arr:
 
 def _relief(field: _Noise, pts: Arr) -> Arr:
     """Height of the plateau above the valley floor at ``(N, 2)`` points, 130–240 m."""
-    return 185.0 + 42.0 * np.clip(field(pts), -1.3, 1.3)
+    return 185.0 + (MAX_RELIEF_M - 185.0) / 1.3 * np.clip(field(pts), -1.3, 1.3)
 
 
 def _floor_base(plane: tuple[float, Arr, Arr], pts: Arr) -> Arr:
@@ -560,7 +567,10 @@ def _build_scene(config: SyntheticData, seed: int) -> _Scene:
             line=line, z0=float(zf[ic] + 1.0),
             rise_m=float(relief[ic] * r_geo.uniform(1.0, 1.15)),
             concavity=float(r_geo.uniform(0.9, 1.25)),
-            floor_m=floor, side_slope=slope, reach_m=floor + (relief[ic] + 80.0) / slope))
+            # Beyond the reach the side valley's surface clears the highest possible terrain
+            # (relief varies in space, the floor slopes) by > 60 m, so cutting it off there
+            # leaves no step.
+            floor_m=floor, side_slope=slope, reach_m=floor + (MAX_RELIEF_M + 100.0) / slope))
     terrain = _Terrain(axis, width_field, relief_field, floor_plane, river, river_hw, river_z,
                        tributaries,
                        hills=_Noise(r_noise, centre, radius, HILL_OCTAVES),
@@ -707,10 +717,10 @@ def _villages(r_vil: np.random.Generator, n_vil: int, aoi_box: tuple[float, floa
     river_tree = river.tree
     for ic in _stratified(r_vil, aoi_idx, n_main):
         tc = float(main.t[ic])
-        half = r_vil.uniform(175.0, 450.0)
+        half = r_vil.uniform(250.0, 600.0)
         parts.append(_along(r_vil, main, tc - half, tc + half, ROAD_HALF_WIDTH_M["primary"],
                             tc, half / 1.3, 0.95, back_row=0.4))
-        if r_vil.random() < 0.6:
+        if r_vil.random() < 0.75:
             # A bridge and a street along the far bank, like the two halves of an Ahr village.
             h2 = half * r_vil.uniform(0.5, 0.9)
             i0, i1 = np.searchsorted(main.t, [tc - h2, tc + h2])
@@ -723,7 +733,7 @@ def _villages(r_vil: np.random.Generator, n_vil: int, aoi_box: tuple[float, floa
                 roads.append(_Road("residential", far, {"highway": "residential"}))
                 parts.append(_along(r_vil, far, 0.0, far.length, ROAD_HALF_WIDTH_M["residential"],
                                     far.length / 2, far.length / 2.5, 0.9, back_row=0.3))
-        n_streets = max(1, int(round(2 * half / 110.0)))
+        n_streets = max(1, int(round(2 * half / 90.0)))
         for ts in tc - half + 25 + (np.arange(n_streets) + r_vil.uniform(0.1, 0.9, n_streets)) \
                 * (2 * half - 50) / n_streets:
             p, _, nor = main.sample(np.array([ts]))
@@ -866,8 +876,22 @@ def _flood_grid(terrain: _Terrain, aoi_box: tuple[float, float, float, float], f
     ys = y1 - (np.arange(ny) + 0.5) * FLOOD_RES_M
     gx, gy = np.meshgrid(xs, ys)
     pts = np.stack([gx.ravel(), gy.ravel()], axis=1)
-    hand, dr, hw = terrain.hand(pts, corridor)
-    hand = hand.reshape(ny, nx)
+    # Blocks of 10 × 10 cells farther than the corridor from the river are skipped whole.
+    block = 10
+    bx = x0 + (np.arange(-(-nx // block)) + 0.5) * block * FLOOD_RES_M
+    by = y1 - (np.arange(-(-ny // block)) + 0.5) * block * FLOOD_RES_M
+    bgx, bgy = np.meshgrid(bx, by)
+    d_block, _ = terrain.river.tree.query(
+        np.stack([bgx.ravel(), bgy.ravel()], axis=1),
+        distance_upper_bound=corridor + block * FLOOD_RES_M, workers=-1)
+    near = np.isfinite(d_block).reshape(len(by), len(bx))
+    near = np.repeat(np.repeat(near, block, axis=0), block, axis=1)[:ny, :nx].ravel()
+    idx = np.flatnonzero(near)
+    hand_flat = np.full(len(pts), np.inf)
+    dr = np.full(len(pts), np.inf)
+    hw = np.full(len(pts), np.inf)
+    hand_flat[idx], dr[idx], hw[idx] = terrain.hand(pts[idx], corridor)
+    hand = hand_flat.reshape(ny, nx)
     channel = (dr < hw).reshape(ny, nx)
     wet = hand < fh
     labels, _ = ndimage.label(wet)
@@ -875,9 +899,10 @@ def _flood_grid(terrain: _Terrain, aoi_box: tuple[float, float, float, float], f
     connected = np.isin(labels, seeds[seeds > 0])
     event = connected & ~channel
     # Standing water stays in low patches; elsewhere the receded flood left traces.
-    patches = patch_noise(pts).reshape(ny, nx)
-    standing = event & (hand < 0.55 * fh) & (patches > 0.35)
-    classes = np.where(standing, 1, np.where(event, 2, 0)).astype(np.uint8)
+    low = np.flatnonzero((event & (hand < 0.55 * fh)).ravel())
+    standing = np.zeros(ny * nx, dtype=bool)
+    standing[low] = patch_noise(pts[low]) > 0.35
+    classes = np.where(standing.reshape(ny, nx), 1, np.where(event, 2, 0)).astype(np.uint8)
     transform = Affine(FLOOD_RES_M, 0.0, x0, 0.0, -FLOOD_RES_M, y1)
     return classes, transform, hand
 

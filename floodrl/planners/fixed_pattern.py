@@ -258,6 +258,9 @@ class FixedPatternPlan:
         size_m: Edge of the square map it was fitted for, metres.
         history: Best score after each iteration.
         report: Search settings and timing.
+        layout: The best Lawnmower layout ``(turn, offset_m, strips)`` of the first stage
+            (see :class:`~floodrl.planners.prior_lawnmower.TunedLawnmower`), or None; the
+            planner's fallback when no library schedule is safe from the actual spawn.
     """
 
     schedules: NDArray[np.int8]
@@ -267,6 +270,7 @@ class FixedPatternPlan:
     size_m: float
     history: list[float] = field(default_factory=list)
     report: dict[str, Any] = field(default_factory=dict)
+    layout: tuple[int, float, tuple[int, ...]] | None = None
 
 
 def search_factor(size_px: int, res: float, search_res_m: float) -> int:
@@ -317,6 +321,41 @@ def _evaluate(schedules: NDArray[np.int64], spawns: NDArray[np.float64], physics
     return score, disc, cover
 
 
+def _best_layout(train_tiles: Sequence[Tile], weights: NDArray[np.float64],
+                 spawns: NDArray[np.float64], fleet: Fleet, sensor: Sensor,
+                 config: FixedPattern) -> tuple[tuple[int, float, tuple[int, ...]] | None,
+                                                NDArray[np.int64], float]:
+    """The Lawnmower layout with the best training objective that is safe from every spawn.
+
+    Returns ``(layout, its (P, N, n_dec) schedules from each spawn by drone rank, score)``.
+    """
+    from floodrl.config import PriorLawnmower
+    from floodrl.planners.prior_lawnmower import candidates, fly_candidates
+
+    n = int(fleet.n_drones)
+    cands = candidates(n, float(sensor.footprint_m), config.layout_offsets)
+    margins = PriorLawnmower(border_margin_m=config.border_margin_m,
+                             separation_margin_m=config.separation_margin_m)
+    shape, res = train_tiles[0].shape, float(train_tiles[0].resolution_m)
+    total = np.zeros(len(cands))
+    ok = np.ones(len(cands), bool)
+    scheds = []
+    for spawn_poses in spawns:
+        fl = fly_candidates(cands, spawn_poses, fleet, sensor, shape, res, margins)
+        total += fl.covered.reshape(len(cands), -1) @ weights.ravel()
+        total += config.coverage_weight * fl.coverage
+        ok &= fl.safe
+        order = np.argsort(spawn_poses[:, 0], kind="stable")
+        scheds.append(fl.actions[:, order, :])
+    if not ok.any():
+        return None, np.zeros((0, n, 0), np.int64), float("nan")
+    score = np.where(ok, total / len(spawns), -np.inf)
+    best = int(np.argmax(score))
+    c = cands[best]
+    return ((c.turn, c.offset_m, c.strips), np.stack([s[best] for s in scheds]),
+            float(score[best]))
+
+
 def fit_fixed_pattern(train_tiles: Sequence[Tile], fleet: Fleet, sensor: Sensor, spawn: Spawn,
                       reward: Reward, config: FixedPattern, seed: int = 0,
                       initial: Sequence[NDArray[Any]] = ()) -> FixedPatternPlan:
@@ -359,10 +398,22 @@ def fit_fixed_pattern(train_tiles: Sequence[Tile], fleet: Fleet, sensor: Sensor,
 
     # Start near straight flight: the safe default of a formation entering the map.
     probs = np.tile(np.array([0.2, 0.6, 0.2]), (n, n_dec, 1))
+    extra = [np.asarray(s, np.int64).reshape(n, n_dec) for s in initial]
+    layout = None
+    if config.layout_offsets > 0:
+        layout, layout_scheds, layout_score = _best_layout(
+            train_tiles, fine, spawns, fleet, sensor, config)
+        report_layout = {"layout": layout, "layout_score": layout_score}
+        if layout is not None:
+            # Centre the search on the best layout's schedule from the ideal spawn.
+            onehot = np.eye(3)[layout_scheds[0]]
+            probs = 0.1 * probs + 0.9 * onehot
+            extra += list(layout_scheds)
+    else:
+        report_layout = {}
     n_elite = max(2, int(round(config.elite_frac * config.population)))
     library: dict[bytes, tuple[float, float, float, NDArray[np.int64]]] = {}
     history: list[float] = []
-    extra = [np.asarray(s, np.int64).reshape(n, n_dec) for s in initial]
     elites = np.zeros((0, n, n_dec), np.int64)
     for it in range(config.iterations):
         cum = probs.cumsum(axis=2)
@@ -395,8 +446,9 @@ def fit_fixed_pattern(train_tiles: Sequence[Tile], fleet: Fleet, sensor: Sensor,
         scores=np.array([b[0] for b in best]),
         train_discovery=np.array([b[1] for b in best]),
         train_coverage=np.array([b[2] for b in best]),
-        size_m=size_m, history=history,
-        report={"iterations": config.iterations, "population": config.population,
+        size_m=size_m, history=history, layout=layout,
+        report={**report_layout,
+                "iterations": config.iterations, "population": config.population,
                 "noise_samples": config.noise_samples,
                 "n_train_tiles": len(train_tiles),
                 "n_damaged_train_tiles": int(sum(int((t.damage >= reward.target_min_grade)
@@ -428,6 +480,8 @@ class FixedPatternPlanner:
             raise ValueError(f"fixed_pattern plan: fitted for a {plan.size_m:g} m map, "
                              f"got {map_size_m:g} m")
         self.plan = plan
+        self.fleet, self.sensor = fleet, sensor
+        self.tile_res = float(res)
         self.size_m = float(map_size_m)
         self.config = config
         # Only poses matter to the safety check: a coarse scratch grid keeps it fast.
@@ -453,13 +507,35 @@ class FixedPatternPlanner:
                   self.config.separation_margin_m)[:, 0]
         if ok.any():
             index = int(np.flatnonzero(ok)[0])
+        elif self.plan.layout is not None:
+            fallback = self._layout_schedule(poses)
+            res = fly(poses[None], fallback[None], self.physics, self.shape, self.res)[0]
+            if safe(res[:, None], self.physics, self.config.border_margin_m,
+                    self.config.separation_margin_m)[0, 0]:
+                return fallback, len(lib)
+            index = self._widest(results)
         else:
+            index = self._widest(results)
+        return per_drone[index if index >= 0 else -1 - index], (index if index >= 0 else -1)
+
+    def _layout_schedule(self, poses: NDArray[np.float64]) -> NDArray[np.int64]:
+        """The fitted Lawnmower layout's actions from ``poses`` (world frame)."""
+        from floodrl.planners.prior_lawnmower import TunedLawnmower
+
+        assert self.plan.layout is not None
+        turn, offset, strips = self.plan.layout
+        lawn = TunedLawnmower(self.fleet, self.sensor, self.size_m, turn, offset, strips)
+        px = int(round(self.size_m / self.tile_res))
+        return schedule_of(lawn, poses, self.fleet, self.sensor, px, self.tile_res)
+
+    def _widest(self, results: NDArray[np.float64]) -> int:
+        """``-1 - index`` of the library entry with the widest safety margin."""
+        if True:
             sep = results[:, 3] - self.physics.min_sep if self.physics.n_drones > 1 else (
                 np.full(len(results), np.inf))
             margin = np.minimum(results[:, 2], sep)
             margin = np.where(results[:, 4] == 0, margin, -np.inf)
-            index = -1 - int(np.argmax(margin))
-        return per_drone[index if index >= 0 else -1 - index], (index if index >= 0 else -1)
+            return -1 - int(np.argmax(margin))
 
     def predict(self, observation: dict[str, NDArray[Any]], state: Any = None,
                 episode_start: NDArray[np.bool_] | None = None,

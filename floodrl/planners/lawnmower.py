@@ -12,17 +12,24 @@ Plan, made at the first decision of an episode:
 2. *Strips*: the map is cut across the sweep direction into N equal strips; drones take them in
    the order of their lateral position. In its strip a drone owns lanes one footprint apart,
    starting half a footprint inside the strip's edge.
-3. Each drone first flies to the lane of its strip nearest to its spawn, then sweeps its lanes
-   towards the side of the strip with more of them, and back: at the far end of a lane it makes
-   a U-turn at the minimum radius (full yaw rate) as late as keeps the turn's apex half a
-   footprint inside the map.
+3. *First lanes*: the fleet reaches the far edge together, so the first U-turns must not bring
+   neighbours together. The planner picks a split: drones left of it turn to the low lateral
+   side, the others to the high side (neighbours turn the same way or apart), and for each drone
+   a first lane of its strip from which that U-turn stays inside the map, neighbours at least
+   twice ``fleet.min_separation_m`` apart (beyond one U-turn's reach when they turn the same
+   way), nearest to the spawn overall.
+4. Each drone first flies to its first lane, then sweeps lane by lane (one footprint apart) to
+   that side and back: at the far end of a lane it makes a U-turn at the minimum radius (full yaw
+   rate) as late as keeps the turn's apex half a footprint inside the map.
 
 Lane tracking is a one-decision look-ahead controller: of the three actions it takes the one whose
 predicted pose after the decision (the env's Euler step, ``action_repeat`` steps) best matches a
 desired heading, the lane direction bent towards the lane by ``atan(cross_track / lookahead)``.
 
 Designed for formation entries: with ``uniform_sector`` spawns (drones entering from different
-edges) it still flies its lanes but it does not guarantee separation.
+edges) it still flies its lanes but does not guarantee separation, nor does it for a fleet too
+dense for the map (e.g. 4 drones and 192 m lanes on 1 km), where no conflict-free first turn
+exists.
 """
 
 from __future__ import annotations
@@ -88,6 +95,7 @@ class LawnmowerPlanner:
         self.k = int(fleet.action_repeat)
         self.footprint = float(sensor.footprint_m)
         self.radius = self.speed / self.omega
+        self.min_sep = float(fleet.min_separation_m)
         self.lookahead = float(lookahead_m)
         self._plans: list[_EnvPlan | None] = []
 
@@ -157,23 +165,73 @@ class LawnmowerPlanner:
         _, _, _, _, _, len_l = self._frame(axis)
         lateral = np.array([self._to_frame(axis, float(x[d]), float(y[d]))[1]
                             for d in range(self.n)])
-        order = np.argsort(lateral, kind="stable")
+        order = [int(d) for d in np.argsort(lateral, kind="stable")]
         width = len_l / self.n
-        plan = _EnvPlan(axis=axis, drones=[_DronePlan(lanes=[0.0]) for _ in range(self.n)])
-        margin = min(0.5 * self.footprint, 0.25 * len_l)
-        for rank, d in enumerate(order):
+        # A U-turn moves about max(2R, footprint) sideways; lanes and turns keep this margin.
+        margin = 10.0
+        reach = max(2.0 * self.radius, self.footprint)
+        strips = []
+        for rank in range(self.n):
             lo = rank * width
             n_lanes = max(1, math.ceil(width / self.footprint - 1e-9))
-            lanes = [min(max(lo + 0.5 * self.footprint + j * self.footprint, margin),
-                         len_l - margin) for j in range(n_lanes)]
-            start = int(np.argmin([abs(lane - lateral[d]) for lane in lanes]))
-            above, below = n_lanes - 1 - start, start
-            plan.drones[d] = _DronePlan(lanes=lanes, lane=start, step=1 if above >= below else -1,
-                                        target=lanes[start])
-        for d in range(self.n):
+            lanes = [lo + 0.5 * self.footprint + j * self.footprint for j in range(n_lanes)]
+            lanes = [lane for lane in lanes if margin <= lane <= len_l - margin]
+            strips.append(lanes or [min(max(lo + 0.5 * width, margin), len_l - margin)])
+        firsts, turns = self._choose_first_lanes(strips, lateral[order], len_l, margin, reach)
+        plan = _EnvPlan(axis=axis, drones=[_DronePlan(lanes=[0.0]) for _ in range(self.n)])
+        for rank, d in enumerate(order):
+            lanes = sorted(set(strips[rank]) | {firsts[rank], firsts[rank] + turns[rank]
+                                                * self.footprint})
+            lanes = [lane for lane in lanes if margin <= lane <= len_l - margin]
+            first = lanes.index(firsts[rank]) if firsts[rank] in lanes else 0
+            plan.drones[d] = _DronePlan(lanes=lanes, lane=first, step=turns[rank],
+                                        target=lanes[first])
             s_heading = th[d] - axis * 0.5 * math.pi
             plan.drones[d].direction = 1.0 if math.cos(s_heading) >= 0 else -1.0
         return plan
+
+    def _choose_first_lanes(self, strips: list[list[float]], lateral: NDArray[np.float64],
+                            len_l: float, margin: float,
+                            reach: float) -> tuple[list[float], list[int]]:
+        """First lane and first U-turn side (-1 / +1 laterally) per drone, in lateral order.
+
+        The fleet reaches the far edge together, so the first U-turns must not bring neighbours
+        together: drones ``< k`` turn to the low side, the others to the high side (pairs either
+        turn the same way or apart). Of the split points ``k`` and lanes that keep every turn
+        inside the map and neighbours twice the minimum separation apart (beyond one turn's
+        reach when they turn the same way), take the one nearest to the spawn.
+        """
+        n = len(strips)
+        min_gap = 2.0 * self.min_sep
+        best: tuple[float, list[float], list[int]] | None = None
+        for k in range(n + 1):
+            turns = [-1 if rank < k else 1 for rank in range(n)]
+            options = [[lane for lane in strips[rank]
+                        if margin <= lane + turns[rank] * reach <= len_l - margin]
+                       for rank in range(n)]
+            if any(not o for o in options):
+                continue
+            combos = 1
+            for o in options:
+                combos *= len(o)
+            if combos > 4096:  # large fleets: nearest feasible lane per drone
+                options = [[_nearest(o, float(lateral[rank]))] for rank, o in enumerate(options)]
+            for combo in _product(options):
+                # Neighbours turning the same way need room for one's whole turn beside the
+                # other's lane (their turns need not be simultaneous); diverging ones less.
+                gaps = [(b - a) - (reach if turns[r] == turns[r + 1] else 0.0)
+                        for r, (a, b) in enumerate(zip(combo, combo[1:], strict=False))]
+                if any(gap < min_gap for gap in gaps):
+                    continue
+                cost = float(np.abs(np.asarray(combo) - lateral).sum())
+                if best is None or cost < best[0]:
+                    best = (cost, list(combo), turns)
+        if best is not None:
+            return best[1], best[2]
+        # No conflict-free first turn exists (a fleet too dense for the map): nearest lanes,
+        # turning towards the map centre.
+        nearest = [_nearest(lanes, float(lateral[rank])) for rank, lanes in enumerate(strips)]
+        return nearest, [1 if lane < 0.5 * len_l else -1 for lane in nearest]
 
     # ---- control ------------------------------------------------------------------------------
     def _predict_pose(self, x: float, y: float, th: float, action: int) -> tuple[float, float,
@@ -247,3 +305,14 @@ class LawnmowerPlanner:
 
 def _wrap(angle: float) -> float:
     return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def _product(options: list[list[float]]) -> list[tuple[float, ...]]:
+    combos: list[tuple[float, ...]] = [()]
+    for option in options:
+        combos = [c + (value,) for c in combos for value in option]
+    return combos
+
+
+def _nearest(values: list[float], target: float) -> float:
+    return min(values, key=lambda v: abs(v - target))

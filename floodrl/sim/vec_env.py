@@ -1,8 +1,11 @@
 """Many copies of the fleet env stepped in one process, as a Stable-Baselines3 ``VecEnv``.
 
 All copies share one :class:`~floodrl.sim.env.FleetSimulator`; one ``step`` is one Numba call
-for the physics and stamping of every copy plus one for the observations, so no observation is
-pickled through a pipe. The conventions, observation and reward are those of
+(:func:`~floodrl.sim.kernels.step_render_batch`: physics, footprint stamping and observations of
+every copy, copy by copy) plus one for the first observations of the copies that reset, so no
+observation is pickled through a pipe. Memory: per tile 1 MB of layers, per copy 250 KB of
+coverage grid (500 × 500 tiles); throughput per core peaks at a few copies (see
+``benchmarks/env_throughput.py --scaling``). The conventions, observation and reward are those of
 :class:`~floodrl.sim.env.FleetCoverageEnv`; copy ``i`` with seed ``s + i`` plays exactly the
 episodes of a ``FleetCoverageEnv`` reset with ``seed=s + i`` and then without a seed.
 

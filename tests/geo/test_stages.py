@@ -114,7 +114,9 @@ def test_real_aoi15_local_scenario(tmp_path: Path) -> None:
     )
     metrics = _run_all(params, tmp_path)
     assert 55 < metrics["aoi_area_km2"] < 65
-    assert metrics["splits"]["val"] == 5 and metrics["splits"]["test"] == 5
+    for split in ("val", "test"):
+        counts = getattr(params.tiles, split)
+        assert metrics["splits"][split] == counts.important + counts.empty
     assert 0.2 < metrics["dem_coverage_mean"] < 0.8  # SRTM N50E007 covers only east of 7° E
     index = read_tile_index(tmp_path / "data/tiles/index.gpkg")
     points = read_ems_product(EMS_REAL, "EPSG:25832").points

@@ -38,6 +38,25 @@ def test_coverage_and_no_crash_on_20_test_spawns() -> None:
           f"min separation {min(m['separation_min_m'] for m in metrics):.1f} m")
 
 
+@pytest.mark.parametrize("n_drones", [1, 2])
+def test_other_fleet_sizes_fly_safely(n_drones: int) -> None:
+    fleet = Fleet(n_drones=n_drones)
+    env = FleetCoverageEnv([make_tile("empty", seed=0)], fleet=fleet,
+                           spawn_mode="gaussian_formation")
+    planner = LawnmowerPlanner(fleet, Sensor(), 1000.0)
+    for seed in range(5):
+        obs, _ = env.reset(seed=seed)
+        start = True
+        while True:
+            action, _ = planner.predict(obs, episode_start=np.array([start]))
+            start = False
+            obs, _, term, trunc, info = env.step(action)
+            if term or trunc:
+                break
+        assert not info["metrics"]["crashed"]
+        assert info["metrics"]["coverage"] > 0.2 * n_drones
+
+
 def test_uses_only_the_pose_and_batches() -> None:
     tiles = [make_tile("village", seed=s) for s in range(2)]
     venv = BatchedFleetVecEnv(tiles, 3, spawn_mode="gaussian_formation", seed=4)

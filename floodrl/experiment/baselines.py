@@ -1,0 +1,338 @@
+"""Baselines that know what the agent knows, fitted on the training tiles and evaluated beside it.
+
+Three controllers separate the sources of a method's discovery (the baselines issue):
+
+* ``fixed_pattern`` — the best open-loop plan for the training tiles: dataset bias alone
+  (:mod:`floodrl.planners.fixed_pattern`);
+* ``prior_lawnmower`` — the Lawnmower with its lanes fitted per tile to the prior map: priors
+  without search (:mod:`floodrl.planners.prior_lawnmower`);
+* ``greedy_planner`` — receding-horizon search on the prior map updated by the damage channel:
+  priors plus on-line search (:mod:`floodrl.planners.greedy`);
+
+and :mod:`floodrl.experiment.replay` adds to every episode row (of any method) the discovery its
+path would have made on the other test tiles and the difference, the *adaptation*.
+
+Integration with the evaluate stage::
+
+    artifacts = fit_baselines(train_tiles, val_tiles, params)          # once, training data only
+    methods = {"agent": agent, "lawnmower": lawnmower_factory(...),
+               **baseline_methods(artifacts, params)}
+    table = run_episodes(test_tiles, methods, seeds, ...,
+                         keep_trajectories=all_pairs(test_tiles, seeds))
+    rows = add_adaptation(table.rows, table.trajectories, test_tiles,
+                          params.sensor.footprint_m, params.reward.target_min_grade)
+
+:func:`evaluate_baselines` does exactly this in one call. The planners see the prior map through
+a hook that reads the *static layers* (infra, DEM) of the tile an env is playing; the hidden
+damage of a test tile never reaches them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from numpy.typing import NDArray
+
+from floodrl.config import Params
+from floodrl.experiment.evaluate import EpisodeTable, MethodFactory, Predictor, run_episodes
+from floodrl.experiment.prior_model import PriorModel, fit_prior_model, static_layers
+from floodrl.experiment.replay import add_adaptation
+from floodrl.planners.fixed_pattern import (
+    FixedPatternPlan,
+    FixedPatternPlanner,
+    Physics,
+    fit_fixed_pattern,
+    formation_spawns,
+    schedule_of,
+)
+from floodrl.tile import Tile
+
+log = logging.getLogger(__name__)
+
+FIXED_PATTERN, PRIOR_LAWNMOWER, GREEDY = "fixed_pattern", "prior_lawnmower", "greedy_planner"
+BASELINE_COLUMNS = ("method", "tile_id", "seed", "coverage", "discovery", "flood_discovery",
+                    "survival_steps", "crashed", "separation_mean_m", "separation_min_m",
+                    "cross_tile_discovery", "adaptation")
+
+
+@dataclass
+class BaselineArtifacts:
+    """What :func:`fit_baselines` fits on the training tiles.
+
+    Attributes:
+        prior: The damage prior (None when no method needs it).
+        fixed_plan: The open-loop plan library (None when ``fixed_pattern`` is not run).
+        report: Fit statistics: prior validation metrics (ROC-AUC, Brier, ECE), the plan's
+            training discovery, timings.
+    """
+
+    prior: PriorModel | None = None
+    fixed_plan: FixedPatternPlan | None = None
+    report: dict[str, Any] = field(default_factory=dict)
+
+    def save(self, folder: Path) -> dict[str, str]:
+        """Write ``prior.pkl``, ``fixed_pattern.npz`` and ``baselines.json`` into ``folder``.
+
+        Returns:
+            Name → path of every file written.
+        """
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        out: dict[str, str] = {}
+        if self.prior is not None:
+            out["prior"] = str(self.prior.save(folder / "prior.pkl"))
+        if self.fixed_plan is not None:
+            plan = self.fixed_plan
+            tmp = folder / ".fixed_pattern.tmp.npz"
+            np.savez_compressed(tmp, schedules=plan.schedules, scores=plan.scores,
+                                train_discovery=plan.train_discovery,
+                                train_coverage=plan.train_coverage,
+                                size_m=np.float64(plan.size_m),
+                                history=np.asarray(plan.history, np.float64))
+            tmp.replace(folder / "fixed_pattern.npz")
+            out["fixed_pattern"] = str(folder / "fixed_pattern.npz")
+        tmp_json = folder / ".baselines.tmp.json"
+        tmp_json.write_text(json.dumps(self.report, indent=2, default=_json_default))
+        tmp_json.replace(folder / "baselines.json")
+        out["report"] = str(folder / "baselines.json")
+        return out
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return str(value)
+
+
+def fit_baselines(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params: Params,
+                  methods: Sequence[str] | None = None) -> BaselineArtifacts:
+    """Fit the prior model and the fixed pattern on the training tiles only.
+
+    Args:
+        train_tiles: The training split (fits the prior and the plan).
+        val_tiles: The validation split (only scores the prior: ROC-AUC etc.).
+        params: All parameters (``baselines``, ``fleet``, ``sensor``, ``spawn``, ``reward``).
+        methods: Baselines to prepare (default ``params.baselines.methods``).
+
+    Returns:
+        The fitted artifacts.
+
+    Raises:
+        ValueError: Without training tiles, or when the fixed pattern's spawn is not
+            ``gaussian_formation``.
+    """
+    if not train_tiles:
+        raise ValueError("baselines: no training tiles")
+    cfg = params.baselines
+    methods = list(cfg.methods if methods is None else methods)
+    report: dict[str, Any] = {"methods": methods}
+    artifacts = BaselineArtifacts(report=report)
+    if PRIOR_LAWNMOWER in methods or GREEDY in methods:
+        started = time.perf_counter()
+        prior = fit_prior_model(train_tiles, cfg.prior, params.reward.target_min_grade,
+                                cfg.seed, val_tiles)
+        report["prior"] = {**prior.report, "fit_s": round(time.perf_counter() - started, 2)}
+        artifacts.prior = prior
+        log.info("prior model: validation ROC-AUC %s", prior.report.get("val", {}).get("roc_auc"))
+    if FIXED_PATTERN in methods:
+        if params.spawn.test != "gaussian_formation":
+            raise ValueError(f"baselines.fixed_pattern: needs spawn.test=gaussian_formation, "
+                             f"got {params.spawn.test!r}")
+        from floodrl.planners.lawnmower import LawnmowerPlanner
+
+        size_px = train_tiles[0].shape[0]
+        res = float(train_tiles[0].resolution_m)
+        physics = Physics.of(params.fleet, params.sensor)
+        nominal = formation_spawns(1, physics, size_px * res, params.spawn,
+                                   np.random.default_rng(cfg.seed))[0]
+        # The Lawnmower's own actions from the ideal spawn seed the search.
+        lawn = schedule_of(LawnmowerPlanner(params.fleet, params.sensor, size_px * res),
+                           nominal, params.fleet, params.sensor, size_px, res)
+        order = np.argsort(nominal[:, 0], kind="stable")
+        plan = fit_fixed_pattern(train_tiles, params.fleet, params.sensor, params.spawn,
+                                 params.reward, cfg.fixed_pattern, cfg.seed,
+                                 initial=[lawn[order]])
+        artifacts.fixed_plan = plan
+        report["fixed_pattern"] = {**plan.report, "best_score": float(plan.scores[0]),
+                                   "train_discovery": float(plan.train_discovery[0]),
+                                   "train_coverage": float(plan.train_coverage[0]),
+                                   "history": plan.history}
+        log.info("fixed pattern: training discovery %.3f", plan.train_discovery[0])
+    return artifacts
+
+
+class PriorMaps:
+    """Prior maps of the tiles a bank of envs plays, from their static layers only (cached).
+
+    Args:
+        model: The fitted prior.
+        bank: The environments (:class:`~floodrl.sim.env.FleetCoverageEnv`) of one evaluation;
+            env ``i``'s current tile is read from its simulator.
+    """
+
+    def __init__(self, model: PriorModel, bank: Sequence[Any]) -> None:
+        self.model = model
+        self.bank = list(bank)
+        self._cache: dict[str, NDArray[np.float32]] = {}
+
+    def tile_of(self, env_index: int) -> Tile:
+        """The tile env ``env_index`` is playing."""
+        env = self.bank[env_index]
+        sim = getattr(env, "sim", None)
+        if sim is None:
+            raise ValueError(f"prior hook: env {env_index} has no simulator (expected a "
+                             "FleetCoverageEnv)")
+        return sim.tiles[int(sim.env_tile[0])]
+
+    def __call__(self, env_index: int) -> NDArray[np.float32]:
+        """``(H, W)`` prior of env ``env_index``'s tile (static layers only)."""
+        static = static_layers(self.tile_of(env_index))
+        if static.tile_id not in self._cache:
+            self._cache[static.tile_id] = self.model.predict_map(static)
+        return self._cache[static.tile_id]
+
+
+def baseline_methods(artifacts: BaselineArtifacts, params: Params,
+                     methods: Sequence[str] | None = None) -> dict[str, MethodFactory]:
+    """Factories building each baseline for a bank of envs (the form ``run_episodes`` takes).
+
+    Raises:
+        ValueError: When a method's artifact is missing (fit it first).
+    """
+    cfg = params.baselines
+    methods = list(cfg.methods if methods is None else methods)
+    out: dict[str, MethodFactory] = {}
+
+    def map_size(bank: Sequence[Any]) -> tuple[float, float, float]:
+        sim = bank[0].sim
+        return float(sim.map_w), float(sim.map_h), float(sim.res)
+
+    if FIXED_PATTERN in methods:
+        plan = artifacts.fixed_plan
+        if plan is None:
+            raise ValueError("baselines: fixed_pattern has no fitted plan (run fit_baselines)")
+
+        def make_fixed(bank: Sequence[Any]) -> Predictor:
+            w, _, res = map_size(bank)
+            return FixedPatternPlanner(plan, params.fleet, params.sensor, w, cfg.fixed_pattern,
+                                       res)  # type: ignore[return-value]
+
+        out[FIXED_PATTERN] = make_fixed
+    for name in (PRIOR_LAWNMOWER, GREEDY):
+        if name in methods and artifacts.prior is None:
+            raise ValueError(f"baselines: {name} needs the prior model (run fit_baselines)")
+    prior = artifacts.prior
+    if PRIOR_LAWNMOWER in methods and prior is not None:
+        from floodrl.planners.prior_lawnmower import PriorLawnmowerPlanner
+
+        def make_prior_lawnmower(bank: Sequence[Any]) -> Predictor:
+            w, h, res = map_size(bank)
+            return PriorLawnmowerPlanner(params.fleet, params.sensor, (w, h),
+                                         cfg.prior_lawnmower, PriorMaps(prior, bank),
+                                         res)  # type: ignore[return-value]
+
+        out[PRIOR_LAWNMOWER] = make_prior_lawnmower
+    if GREEDY in methods and prior is not None:
+        from floodrl.planners.greedy import GreedyPlanner
+
+        def make_greedy(bank: Sequence[Any]) -> Predictor:
+            w, h, res = map_size(bank)
+            return GreedyPlanner(params.fleet, params.sensor, params.observation, (w, h),
+                                 cfg.greedy, PriorMaps(prior, bank), res,
+                                 params.reward.target_min_grade)  # type: ignore[return-value]
+
+        out[GREEDY] = make_greedy
+    return out
+
+
+def all_pairs(tiles: Sequence[Tile], seeds: Sequence[int]) -> list[tuple[str, int]]:
+    """Every ``(tile_id, seed)`` of an evaluation (to keep every trajectory for the replay)."""
+    return [(t.tile_id, int(s)) for t in tiles for s in seeds]
+
+
+@dataclass
+class BaselineResult:
+    """Output of :func:`evaluate_baselines`.
+
+    Attributes:
+        rows: Per-episode rows, the evaluation's columns plus ``cross_tile_discovery`` and
+            ``adaptation`` (:data:`BASELINE_COLUMNS` at least).
+        table: The episode table (curves for Fig. 5, trajectories for Fig. 6).
+        artifacts: The fitted prior and plan.
+        decision_ms: Greedy planner decision times (milliseconds, one per env-decision).
+    """
+
+    rows: pd.DataFrame
+    table: EpisodeTable
+    artifacts: BaselineArtifacts
+    decision_ms: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
+
+
+def evaluate_baselines(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile],
+                       test_tiles: Sequence[Tile], params: Params, seeds: Sequence[int],
+                       extra_methods: Mapping[str, Predictor | MethodFactory] | None = None,
+                       tile_classes: Mapping[str, str] | None = None,
+                       artifacts: BaselineArtifacts | None = None,
+                       progress: Callable[[int], None] | None = None) -> BaselineResult:
+    """Fit (unless given) and fly the baselines — and any other methods — on the test tiles.
+
+    Every method meets the same envs and spawns (:func:`run_episodes`); every trajectory is kept
+    and replayed over the other test tiles for the adaptation columns.
+
+    Args:
+        train_tiles, val_tiles: Fit the baselines (validation scores the prior only).
+        test_tiles: Tiles to evaluate on.
+        params: All parameters.
+        seeds: Episode seeds (``evaluate.seed + k``).
+        extra_methods: More methods flown in the same envs (e.g. ``agent``, ``lawnmower``).
+        tile_classes: ``tile_id → class`` for the ``tile_class`` column.
+        artifacts: Already fitted artifacts (skips the fit).
+        progress: Called after each tile and method with the episodes finished.
+
+    Returns:
+        Rows, the episode table, the artifacts and the greedy decision times.
+    """
+    if artifacts is None:
+        artifacts = fit_baselines(train_tiles, val_tiles, params)
+    factories = baseline_methods(artifacts, params)
+    built: dict[str, Predictor] = {}
+
+    def capture(name: str, factory: MethodFactory) -> MethodFactory:
+        def make(bank: Sequence[Any]) -> Predictor:
+            built[name] = factory(bank)
+            return built[name]
+
+        return make
+
+    methods: dict[str, Predictor | MethodFactory] = dict(extra_methods or {})
+    methods.update({name: capture(name, f) for name, f in factories.items()})
+    started = time.perf_counter()
+    table = run_episodes(test_tiles, methods, seeds, fleet=params.fleet, sensor=params.sensor,
+                         observation=params.observation, reward=params.reward,
+                         spawn=params.spawn, spawn_mode=params.spawn.test,
+                         tile_classes=tile_classes,
+                         deterministic=params.evaluate.deterministic,
+                         keep_trajectories=all_pairs(test_tiles, seeds), progress=progress)
+    rows = add_adaptation(table.rows, table.trajectories, test_tiles, params.sensor.footprint_m,
+                          params.reward.target_min_grade)
+    table = dataclasses.replace(table, rows=rows)
+    decision = np.asarray(getattr(built.get(GREEDY), "decision_s", []), np.float64) * 1000.0
+    artifacts.report["evaluation"] = {
+        "wall_s": round(time.perf_counter() - started, 1),
+        "n_episodes": int(len(rows)),
+        "greedy_decision_ms_median": float(np.median(decision)) if decision.size else None,
+        "greedy_decision_ms_p99": float(np.percentile(decision, 99)) if decision.size else None,
+        "greedy_decision_ms_max": float(decision.max()) if decision.size else None,
+    }
+    return BaselineResult(rows=rows, table=table, artifacts=artifacts, decision_ms=decision)

@@ -1,0 +1,746 @@
+"""A receding-horizon planner on the damage prior: what priors plus on-line search are worth.
+
+At every decision the planner searches the fleet's joint action tree ``depth`` decisions deep for
+the most *expected newly seen damage* plus a small coverage term, under a value map built from
+the prior map and what the damage channel has revealed so far, and flies the first joint action
+of the best plan that is provably safe. It knows what the agent knows: the poses (observation
+``vector``), the prior map of the tile's static layers (given per episode through a hook, never
+the hidden damage) and the flood/damage channel of its own observations.
+
+Value map (planning grid of ``plan_res_m`` cells). For a cell ``c``::
+
+    V[c] = min(ratio[c] · Σ_unseen p, n_unseen) + coverage_weight · n_unseen
+
+over the 2 m pixels of ``c`` not yet covered (the planner stamps its own footprints with the
+simulator's kernel, so it knows the covered cells exactly), with ``p`` the prior probability and
+``ratio = (D + a) / (E + a)`` the local surprise: ``D`` damaged pixels revealed and ``E`` their
+prior expectation, both summed over a window of half-side ``update_radius_m`` around ``c``,
+``a = update_strength``. Revealed damage near a cell raises its value, revealed absence lowers it.
+The damage channel is read back into the map frame through the crop's own affine frame
+(:func:`floodrl.sim.kernels._crop_frame`), so only what the camera showed is used.
+
+Search. Each drone's ``3^depth`` action sequences are flown in the env's physics (unicycle,
+heading at the start of each 0.2 s step, ``action_repeat`` steps a decision) and scored by the
+value of the planning cells their footprints newly sweep, plus ``lookahead_weight`` times the
+value of a ``lookahead_m`` corridor ahead of the last pose. The ``beam`` best sequences per drone
+(plus the continuation of the previous plan) enter a joint beam search over drones, whose score
+subtracts the value swept twice by a pair. Plans are tried best first; the first that is
+*safe* is flown.
+
+Safety (never an action that crashes within the horizon, and never a state without a way out).
+A joint plan is safe when every pose of every drone, at every physics step of the horizon, keeps
+``border_margin_m`` inside the map and every pair keeps ``min_separation_m +
+separation_margin_m``, **and** after the horizon each drone has an *escape* — fly straight 0 or
+``escape_straight_m`` metres, then circle left or right at the full yaw rate — such that all the
+escapes together keep those margins for one full circle after the last of them starts circling
+(circles repeat, so that is forever). The previous plan's continuation with its own escape is
+always among the candidates and stays safe, so once a safe plan exists every later decision has
+one. Where none exists (it cannot, e.g., at a spawn closer to the border than a turn radius),
+the planner relaxes the margins to zero, then flies the best in-horizon plan.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+from floodrl.config import Fleet, Greedy, Observation, Sensor
+from floodrl.sim import kernels
+
+PriorHook = Callable[[int], NDArray[np.floating]]
+
+_N_ESC = 5  # straight-0 left/right, straight-M left/right, the previous plan's own escape
+
+
+# ---- value map --------------------------------------------------------------------------------
+@njit(cache=True)
+def _reveal(image: NDArray[np.uint8], poses: NDArray[np.float64], prior: NDArray[np.float32],
+            seen: NDArray[np.uint8], dmg: NDArray[np.float64], exp: NDArray[np.float64],
+            layer_step_m: float, res: float, factor: int, damaged_value: int) -> None:
+    """Read each drone's flood/damage channel back into the map; count revealed damage.
+
+    Every map pixel a crop pixel sampled (the env's nearest-neighbour sampling) is marked seen
+    once; ``dmg`` and ``exp`` (planning grid) get its damage (channel value ``>=
+    damaged_value``) and its prior probability.
+    """
+    h_px, w_px = seen.shape
+    map_h = h_px * res
+    p = image.shape[1]
+    for d in range(poses.shape[0]):
+        c = math.cos(poses[d, 2])
+        s = math.sin(poses[d, 2])
+        row0, col0, dri, dci, drj, dcj = kernels._crop_frame(poses[d, 0], poses[d, 1], c, s,
+                                                             layer_step_m, res, map_h, p)
+        chan = image[4 * d + 2]
+        for i in range(p):
+            ri = row0 + i * dri
+            ci = col0 + i * dci
+            for j in range(p):
+                rf = ri + j * drj
+                cf = ci + j * dcj
+                if rf < 0.0 or rf >= h_px or cf < 0.0 or cf >= w_px:
+                    continue
+                r = int(rf)
+                cc = int(cf)
+                if seen[r, cc] != 0:
+                    continue
+                seen[r, cc] = 1
+                gr = r // factor
+                gc = cc // factor
+                if chan[i, j] >= damaged_value:
+                    dmg[gr, gc] += 1.0
+                exp[gr, gc] += prior[r, cc]
+
+
+@njit(cache=True)
+def _box_sum(a: NDArray[np.float64], radius: int) -> NDArray[np.float64]:
+    """Sum of ``a`` over the ``(2r + 1)²`` window around each cell (zero outside)."""
+    h, w = a.shape
+    cs = np.zeros((h + 1, w + 1), np.float64)
+    for r in range(h):
+        run = 0.0
+        for c in range(w):
+            run += a[r, c]
+            cs[r + 1, c + 1] = cs[r, c + 1] + run
+    out = np.empty((h, w), np.float64)
+    for r in range(h):
+        r0 = max(0, r - radius)
+        r1 = min(h, r + radius + 1)
+        for c in range(w):
+            c0 = max(0, c - radius)
+            c1 = min(w, c + radius + 1)
+            out[r, c] = cs[r1, c1] - cs[r0, c1] - cs[r1, c0] + cs[r0, c0]
+    return out
+
+
+@njit(cache=True)
+def _value_map(prior: NDArray[np.float32], cov: NDArray[np.uint8], dmg: NDArray[np.float64],
+               exp: NDArray[np.float64], factor: int, radius: int, strength: float,
+               coverage_weight: float) -> NDArray[np.float64]:
+    """The planning-grid value map ``V`` of the module docstring."""
+    h_px, w_px = cov.shape
+    hc = dmg.shape[0]
+    wc = dmg.shape[1]
+    unseen_p = np.zeros((hc, wc), np.float64)
+    unseen_n = np.zeros((hc, wc), np.float64)
+    for r in range(h_px):
+        gr = r // factor
+        for c in range(w_px):
+            if cov[r, c] == 0:
+                gc = c // factor
+                unseen_p[gr, gc] += prior[r, c]
+                unseen_n[gr, gc] += 1.0
+    bd = _box_sum(dmg, radius)
+    be = _box_sum(exp, radius)
+    out = np.empty((hc, wc), np.float64)
+    for r in range(hc):
+        for c in range(wc):
+            ratio = (bd[r, c] + strength) / (be[r, c] + strength)
+            out[r, c] = min(ratio * unseen_p[r, c], unseen_n[r, c]) + coverage_weight * unseen_n[
+                r, c]
+    return out
+
+
+# ---- search -----------------------------------------------------------------------------------
+@njit(cache=True)
+def _advance(x: float, y: float, th: float, action: int, step: float,
+             dtheta: float) -> tuple[float, float, float]:
+    """One physics step of :func:`floodrl.sim.kernels.step_batch` (move, then turn)."""
+    nx = x + step * math.cos(th)
+    ny = y + step * math.sin(th)
+    nth = th + (1 - action) * dtheta
+    if nth >= math.pi:
+        nth -= 2.0 * math.pi
+    elif nth < -math.pi:
+        nth += 2.0 * math.pi
+    return nx, ny, nth
+
+
+@njit(cache=True)
+def _sweep(value: NDArray[np.float64], mark: NDArray[np.int64], mark_id: int, x: float, y: float,
+           th: float, half_m: float, res: float, cells: NDArray[np.int32], n_cells: int) -> tuple[
+               float, int]:
+    """Collect the value of planning cells under a footprint not yet marked ``mark_id``.
+
+    Cells are the footprint's rows and column spans of :func:`floodrl.sim.kernels._row_interval`
+    on the planning grid. Newly collected cells are appended to ``cells`` (as ``r·W + c``) while
+    there is room. Returns ``(value, n_cells)``.
+    """
+    h, w = value.shape
+    map_h = h * res
+    c = math.cos(th)
+    s = math.sin(th)
+    r0, r1 = kernels._row_range(x, y, c, s, half_m, res, map_h, h)
+    total = 0.0
+    for row in range(r0, r1 + 1):
+        c0, c1 = kernels._row_interval(row, x, y, c, s, half_m, res, map_h, w)
+        for col in range(c0, c1 + 1):
+            if mark[row, col] != mark_id:
+                mark[row, col] = mark_id
+                total += value[row, col]
+                if n_cells < cells.shape[0]:
+                    cells[n_cells] = row * w + col
+                    n_cells += 1
+    return total, n_cells
+
+
+@njit(cache=True)
+def _corridor(value: NDArray[np.float64], mark: NDArray[np.int64], mark_id: int, x: float,
+              y: float, th: float, half_m: float, length_m: float, res: float) -> float:
+    """Value of the unmarked planning cells in the ``length_m`` corridor ahead of a footprint."""
+    if length_m <= 0.0:
+        return 0.0
+    h, w = value.shape
+    map_h = h * res
+    c = math.cos(th)
+    s = math.sin(th)
+    total = 0.0
+    n_f = int(length_m / res)
+    n_u = int(2.0 * half_m / res)
+    for i in range(n_f):
+        f = half_m + (i + 0.5) * res
+        for j in range(n_u):
+            u = -half_m + (j + 0.5) * res
+            px = x + f * c + u * s
+            py = y + f * s - u * c
+            col = int(math.floor(px / res))
+            row = int(math.floor((map_h - py) / res))
+            if 0 <= row < h and 0 <= col < w and mark[row, col] != mark_id:
+                total += value[row, col]
+    return total
+
+
+@njit(cache=True)
+def _inside(x: float, y: float, map_w: float, map_h: float, margin: float) -> bool:
+    return margin <= x <= map_w - margin and margin <= y <= map_h - margin
+
+
+@njit(cache=True)
+def _escape_ok(ea: NDArray[np.float64], eb: NDArray[np.float64], la: int, lb: int,
+               sep: float) -> bool:
+    """Whether two escape tracks keep ``sep`` apart over their common checked length."""
+    n = max(la, lb)
+    for t in range(n):
+        dx = ea[t, 0] - eb[t, 0]
+        dy = ea[t, 1] - eb[t, 1]
+        if dx * dx + dy * dy < sep * sep:
+            return False
+    return True
+
+
+@njit(cache=True)
+def plan_step(poses: NDArray[np.float64], value: NDArray[np.float64], res: float, map_w: float,
+              map_h: float, speed: float, yaw_rate: float, dt: float, action_repeat: int,
+              steps_left: int, depth: int, beam: int, half_m: float, min_sep: float,
+              sep_margin: float, border_margin: float, look_m: float, look_w: float,
+              esc_straight_dec: int, tail: NDArray[np.int64], tail_esc: NDArray[np.int64],
+              has_tail: bool, mark: NDArray[np.int64], mark_base: int) -> tuple[
+                  NDArray[np.int64], NDArray[np.int64], NDArray[np.int64], int, int]:
+    """One receding-horizon decision for the fleet (see the module docstring).
+
+    Args:
+        poses: ``(N, 3)`` current poses.
+        value: ``(Hc, Wc)`` planning-grid value map.
+        res: Planning cell size, metres.
+        map_w, map_h: Map extent, metres.
+        speed, yaw_rate, dt, action_repeat: Physics (m/s, rad/s, s, steps per decision).
+        steps_left: Physics steps left in the mission.
+        depth: Decisions searched.
+        beam: Sequences kept per drone.
+        half_m: Half the footprint side, metres.
+        min_sep: ``fleet.min_separation_m``.
+        sep_margin, border_margin: Safety margins, metres.
+        look_m, look_w: Look-ahead corridor length (m) and weight.
+        esc_straight_dec: Decisions flown straight by the second kind of escape.
+        tail: ``(N, depth)`` the previous plan's continuation (valid when ``has_tail``).
+        tail_esc: ``(N, 2)`` its escape: straight decisions left, turn action (0 or 2).
+        has_tail: Whether a verified previous plan exists.
+        mark: ``(Hc, Wc)`` int64 scratch marks; ids from ``mark_base`` on are used.
+        mark_base: First free mark id.
+
+    Returns:
+        ``(actions (N,), next tail (N, depth), next tail escape (N, 2), status, next mark
+        id)``; status 0 = a safe plan, 1 = safe only with zero margins, 2 = in-horizon safe only
+        (no escape), 3 = nothing safe found (the continuation or straight flight is flown).
+    """
+    n_dr = poses.shape[0]
+    n_seq = 3**depth
+    step = speed * dt
+    dtheta = yaw_rate * dt
+    hor = min(depth * action_repeat, steps_left)
+    need_escape = steps_left > depth * action_repeat
+    n_circle = int(math.ceil(2.0 * math.pi / dtheta - 1e-9))
+    esc_len = esc_straight_dec * action_repeat + n_circle
+    hc, wc = value.shape
+    cap = 4096
+    # Per (drone, sequence): value, border feasibility, poses along the horizon, swept cells.
+    val = np.zeros((n_dr, n_seq), np.float64)
+    feas = np.zeros((n_dr, n_seq), np.bool_)
+    track = np.zeros((n_dr, n_seq, max(hor, 1), 2), np.float64)
+    term = np.zeros((n_dr, n_seq, 3), np.float64)
+    cells = np.zeros((n_dr, n_seq, cap), np.int32)
+    ncell = np.zeros((n_dr, n_seq), np.int64)
+    seq_act = np.zeros((n_seq, depth), np.int64)
+    for q in range(n_seq):
+        rem = q
+        for j in range(depth - 1, -1, -1):
+            seq_act[q, j] = rem % 3
+            rem //= 3
+    mid = mark_base
+    for d in range(n_dr):
+        for q in range(n_seq):
+            mid += 1
+            x = poses[d, 0]
+            y = poses[d, 1]
+            th = poses[d, 2]
+            ok = True
+            total = 0.0
+            nc = 0
+            for t in range(hor):
+                a = seq_act[q, t // action_repeat]
+                x, y, th = _advance(x, y, th, a, step, dtheta)
+                track[d, q, t, 0] = x
+                track[d, q, t, 1] = y
+                if not _inside(x, y, map_w, map_h, border_margin):
+                    ok = False
+                v, nc = _sweep(value, mark, mid, x, y, th, half_m, res, cells[d, q], nc)
+                total += v
+            term[d, q, 0] = x
+            term[d, q, 1] = y
+            term[d, q, 2] = th
+            if need_escape:
+                total += look_w * _corridor(value, mark, mid, x, y, th, half_m, look_m, res)
+            val[d, q] = total
+            feas[d, q] = ok
+            ncell[d, q] = nc
+    # Escapes: (straight decisions, turn action) per option; option 4 is the tail's own.
+    esc_m = np.array([0, 0, esc_straight_dec, esc_straight_dec, 0], np.int64)
+    esc_a = np.array([0, 2, 0, 2, 0], np.int64)
+    tail_idx = np.full(n_dr, -1, np.int64)
+    if has_tail:
+        for d in range(n_dr):
+            q = 0
+            for j in range(depth):
+                q = q * 3 + tail[d, j]
+            tail_idx[d] = q
+    esc_track = np.zeros((n_dr, n_seq, _N_ESC, max(esc_len, 1), 2), np.float64)
+    esc_ok = np.zeros((n_dr, n_seq, _N_ESC), np.bool_)
+    esc_n = np.zeros((n_dr, n_seq, _N_ESC), np.int64)
+    if need_escape:
+        for d in range(n_dr):
+            for q in range(n_seq):
+                if not feas[d, q]:
+                    continue
+                for e in range(_N_ESC):
+                    m_dec = esc_m[e]
+                    act = esc_a[e]
+                    if e == _N_ESC - 1:
+                        if tail_idx[d] != q:
+                            continue
+                        m_dec = tail_esc[d, 0]
+                        act = tail_esc[d, 1]
+                    n_st = m_dec * action_repeat
+                    length = n_st + n_circle
+                    x = term[d, q, 0]
+                    y = term[d, q, 1]
+                    th = term[d, q, 2]
+                    ok = True
+                    for t in range(length):
+                        a = 1 if t < n_st else act
+                        x, y, th = _advance(x, y, th, a, step, dtheta)
+                        esc_track[d, q, e, t, 0] = x
+                        esc_track[d, q, e, t, 1] = y
+                        if not _inside(x, y, map_w, map_h, border_margin):
+                            ok = False
+                            break
+                    esc_ok[d, q, e] = ok
+                    esc_n[d, q, e] = length
+    # Candidates per drone: the best `beam` sequences with an escape, plus the continuation.
+    kmax = beam + 1
+    cand = np.full((n_dr, kmax), -1, np.int64)
+    ncand = np.zeros(n_dr, np.int64)
+    for d in range(n_dr):
+        order = np.argsort(-val[d])
+        for q in order:
+            if ncand[d] >= beam:
+                break
+            if not feas[d, q]:
+                continue
+            if need_escape and not esc_ok[d, q].any():
+                continue
+            cand[d, ncand[d]] = q
+            ncand[d] += 1
+        t_q = tail_idx[d]
+        if t_q >= 0:
+            present = False
+            for k in range(ncand[d]):
+                if cand[d, k] == t_q:
+                    present = True
+            if not present:
+                cand[d, ncand[d]] = t_q
+                ncand[d] += 1
+    # Pair tables over candidates: in-horizon separation and value swept by both.
+    sep2 = (min_sep + sep_margin) ** 2
+    pair_ok = np.ones((n_dr, n_dr, kmax, kmax), np.bool_)
+    overlap = np.zeros((n_dr, n_dr, kmax, kmax), np.float64)
+    for d1 in range(n_dr):
+        for d2 in range(d1 + 1, n_dr):
+            for i in range(ncand[d1]):
+                qa = cand[d1, i]
+                mid += 1
+                for c in range(ncell[d1, qa]):
+                    cell = cells[d1, qa, c]
+                    mark[cell // wc, cell % wc] = mid
+                for j in range(ncand[d2]):
+                    qb = cand[d2, j]
+                    ok = True
+                    for t in range(hor):
+                        dx = track[d1, qa, t, 0] - track[d2, qb, t, 0]
+                        dy = track[d1, qa, t, 1] - track[d2, qb, t, 1]
+                        if dx * dx + dy * dy < sep2:
+                            ok = False
+                            break
+                    pair_ok[d1, d2, i, j] = ok
+                    pair_ok[d2, d1, j, i] = ok
+                    ov = 0.0
+                    for c in range(ncell[d2, qb]):
+                        cell = cells[d2, qb, c]
+                        if mark[cell // wc, cell % wc] == mid:
+                            ov += value[cell // wc, cell % wc]
+                    overlap[d1, d2, i, j] = ov
+                    overlap[d2, d1, j, i] = ov
+    # Joint beam over drones.
+    width = 4096
+    combo = np.zeros((width, n_dr), np.int64)
+    score = np.zeros(width, np.float64)
+    n_combo = 0
+    for i in range(ncand[0]):
+        combo[n_combo, 0] = i
+        score[n_combo] = val[0, cand[0, i]]
+        n_combo += 1
+    for d in range(1, n_dr):
+        new_combo = np.zeros((n_combo * ncand[d], n_dr), np.int64)
+        new_score = np.zeros(n_combo * ncand[d], np.float64)
+        m = 0
+        for b in range(n_combo):
+            for j in range(ncand[d]):
+                ok = True
+                s = score[b] + val[d, cand[d, j]]
+                for prev in range(d):
+                    i = combo[b, prev]
+                    if not pair_ok[prev, d, i, j]:
+                        ok = False
+                        break
+                    s -= overlap[prev, d, i, j]
+                if ok:
+                    new_combo[m] = combo[b]
+                    new_combo[m, d] = j
+                    new_score[m] = s
+                    m += 1
+        keep = np.argsort(-new_score[:m])[:width]
+        n_combo = len(keep)
+        for b in range(n_combo):
+            combo[b] = new_combo[keep[b]]
+            score[b] = new_score[keep[b]]
+    order = np.argsort(-score[:n_combo])
+    # Lazily checked escape pairs: -1 unknown, 0 no, 1 yes.
+    esc_pair = np.full((n_dr, n_dr, kmax, kmax, _N_ESC, _N_ESC), -1, np.int8)
+    assign = np.zeros(n_dr, np.int64)
+    chosen = -1
+    status = 3
+    if n_combo > 0 and not need_escape:
+        chosen = order[0]
+        status = 0
+    elif n_combo > 0:
+        for b in order:
+            # Depth-first search over escape assignments.
+            level = 0
+            assign[:] = -1
+            found = False
+            while level >= 0:
+                assign[level] += 1
+                if assign[level] >= _N_ESC:
+                    assign[level] = -1
+                    level -= 1
+                    continue
+                d = level
+                q = cand[d, combo[b, d]]
+                e = assign[d]
+                if not esc_ok[d, q, e]:
+                    continue
+                good = True
+                for prev in range(d):
+                    i = combo[b, prev]
+                    j = combo[b, d]
+                    ep = assign[prev]
+                    known = esc_pair[prev, d, i, j, ep, e]
+                    if known < 0:
+                        qp = cand[prev, i]
+                        r = _escape_ok(esc_track[prev, qp, ep], esc_track[d, q, e],
+                                       esc_n[prev, qp, ep], esc_n[d, q, e], min_sep + sep_margin)
+                        known = 1 if r else 0
+                        esc_pair[prev, d, i, j, ep, e] = known
+                    if known == 0:
+                        good = False
+                        break
+                if not good:
+                    continue
+                if level == n_dr - 1:
+                    found = True
+                    break
+                level += 1
+            if found:
+                chosen = b
+                status = 0
+                break
+        if chosen < 0:
+            chosen = order[0]
+            status = 2
+    actions = np.ones(n_dr, np.int64)
+    next_tail = np.ones((n_dr, depth), np.int64)
+    next_esc = np.zeros((n_dr, 2), np.int64)
+    if chosen < 0:
+        # Nothing in-horizon safe: fly the continuation if there is one, else straight.
+        for d in range(n_dr):
+            if has_tail:
+                actions[d] = tail[d, 0]
+        return actions, next_tail, next_esc, 3, mid + 1
+    for d in range(n_dr):
+        q = cand[d, combo[chosen, d]]
+        actions[d] = seq_act[q, 0]
+        for j in range(depth - 1):
+            next_tail[d, j] = seq_act[q, j + 1]
+        e = assign[d] if status == 0 and need_escape else 0
+        if e < 0:
+            e = 0
+        m_dec = esc_m[e]
+        act = esc_a[e]
+        if e == _N_ESC - 1:
+            m_dec = tail_esc[d, 0]
+            act = tail_esc[d, 1]
+        if m_dec > 0:
+            next_tail[d, depth - 1] = 1
+            next_esc[d, 0] = m_dec - 1
+        else:
+            next_tail[d, depth - 1] = act
+            next_esc[d, 0] = 0
+        next_esc[d, 1] = act
+    return actions, next_tail, next_esc, status, mid + 1
+
+
+@njit(cache=True)
+def _stamp_decision(cov: NDArray[np.uint8], tgt: NDArray[np.uint8], poses: NDArray[np.float64],
+                    actions: NDArray[np.int64], n_steps: int, speed: float, yaw_rate: float,
+                    dt: float, half_m: float, res: float) -> None:
+    """Stamp the footprints of one executed decision into the planner's own coverage record
+    (``tgt``: a zero layer of map size; the kernel reads target codes at each stamped cell)."""
+    gains = np.zeros(4, np.int64)
+    step = speed * dt
+    dtheta = yaw_rate * dt
+    for d in range(poses.shape[0]):
+        x = poses[d, 0]
+        y = poses[d, 1]
+        th = poses[d, 2]
+        for _ in range(n_steps):
+            nx, ny, nth = _advance(x, y, th, actions[d], step, dtheta)
+            kernels.stamp_footprint(cov, tgt, nx, ny, nth, half_m, res, gains, x, y, th)
+            x, y, th = nx, ny, nth
+
+
+class _EnvState:
+    """What the planner remembers of one env's episode."""
+
+    def __init__(self, prior: NDArray[np.float32], hc: int, wc: int, depth: int,
+                 n_drones: int) -> None:
+        h, w = prior.shape
+        self.prior = prior
+        self.cov = np.zeros((h, w), np.uint8)
+        self.seen = np.zeros((h, w), np.uint8)
+        self.dmg = np.zeros((hc, wc), np.float64)
+        self.exp = np.zeros((hc, wc), np.float64)
+        self.mark = np.zeros((hc, wc), np.int64)
+        self.mark_id = 1
+        self.tail = np.ones((n_drones, depth), np.int64)
+        self.tail_esc = np.zeros((n_drones, 2), np.int64)
+        self.has_tail = False
+        self.decision = 0
+        self.last_poses: NDArray[np.float64] | None = None
+        self.last_actions = np.ones(n_drones, np.int64)
+
+
+class GreedyPlanner:
+    """SB3-policy-like receding-horizon planner on a prior map (module docstring).
+
+    Args:
+        fleet, sensor, observation: Environment sections (physics, footprint, crop size).
+        map_size_m: Map edge (square) or ``(map_w, map_h)``, metres.
+        config: Search settings (``baselines.greedy``).
+        prior_for: Hook ``prior_for(env_index) -> (H, W)`` damage probabilities of the tile env
+            ``env_index`` of the batch is playing, called at the first decision of each episode.
+            Only the static layers may go into it (the baselines module builds it from the prior
+            model). Without a hook (or before :meth:`set_prior`) the prior is uniform
+            ``uniform_prior``, which makes the planner a pure coverage planner.
+        res: Pixel size of the tiles, metres.
+        min_grade: Lowest damage grade counted as damaged (``reward.target_min_grade``).
+        uniform_prior: The prior probability used without a hook.
+
+    Raises:
+        ValueError: On a non-positive map size, or a planning cell that does not divide the map.
+    """
+
+    def __init__(self, fleet: Fleet, sensor: Sensor, observation: Observation,
+                 map_size_m: float | tuple[float, float], config: Greedy = Greedy(),
+                 prior_for: PriorHook | None = None, res: float = 2.0, min_grade: int = 1,
+                 uniform_prior: float = 0.0) -> None:
+        from floodrl.sim.env import GRADE_VALUES
+
+        if isinstance(map_size_m, tuple):
+            self.map_w, self.map_h = float(map_size_m[0]), float(map_size_m[1])
+        else:
+            self.map_w = self.map_h = float(map_size_m)
+        if not (self.map_w > 0 and self.map_h > 0):
+            raise ValueError(f"map_size_m={map_size_m}: must be > 0")
+        self.res = float(res)
+        self.w_px = int(round(self.map_w / self.res))
+        self.h_px = int(round(self.map_h / self.res))
+        factor = max(1, int(round(config.plan_res_m / self.res)))
+        while factor > 1 and (self.w_px % factor or self.h_px % factor):
+            factor -= 1
+        self.factor = factor
+        self.hc, self.wc = self.h_px // factor, self.w_px // factor
+        self.plan_res = self.res * factor
+        self.config = config
+        self.n = int(fleet.n_drones)
+        self.speed = float(fleet.speed_mps)
+        self.yaw_rate = math.radians(fleet.yaw_rate_dps)
+        self.dt = float(fleet.dt_s)
+        self.k = int(fleet.action_repeat)
+        self.n_phys = max(1, int(round(fleet.horizon_s / fleet.dt_s)))
+        self.min_sep = float(fleet.min_separation_m)
+        self.half_m = 0.5 * float(sensor.footprint_m)
+        self.layer_step_m = float(sensor.footprint_m) / int(observation.crop_px)
+        self.damaged_value = int(GRADE_VALUES[int(min_grade)])
+        self.radius = max(0, int(round(config.update_radius_m / self.plan_res)))
+        self.esc_dec = int(round(config.escape_straight_m / (self.speed * self.dt * self.k)))
+        self.prior_for = prior_for
+        self.uniform_prior = float(uniform_prior)
+        self._priors: dict[int, NDArray[np.float32]] = {}
+        self._envs: list[_EnvState | None] = []
+        self._zero = np.zeros((self.h_px, self.w_px), np.uint8)
+        self.decision_s: list[float] = []
+        self.status_counts = np.zeros(4, np.int64)
+
+    def set_prior(self, env_index: int, prior: NDArray[np.floating]) -> None:
+        """Use ``prior`` ``(H, W)`` for env ``env_index``'s next episode (instead of the hook)."""
+        arr = np.ascontiguousarray(prior, np.float32)
+        if arr.shape != (self.h_px, self.w_px):
+            raise ValueError(f"prior: expected shape {(self.h_px, self.w_px)}, got {arr.shape}")
+        self._priors[int(env_index)] = arr
+
+    def _prior(self, e: int) -> NDArray[np.float32]:
+        if e in self._priors:
+            return self._priors[e]
+        if self.prior_for is not None:
+            arr = np.ascontiguousarray(self.prior_for(e), np.float32)
+            if arr.shape != (self.h_px, self.w_px):
+                raise ValueError(f"prior_for({e}): expected shape {(self.h_px, self.w_px)}, "
+                                 f"got {arr.shape}")
+            return arr
+        return np.full((self.h_px, self.w_px), self.uniform_prior, np.float32)
+
+    def _start(self, e: int, poses: NDArray[np.float64]) -> _EnvState:
+        st = _EnvState(self._prior(e), self.hc, self.wc, self.config.depth, self.n)
+        gains = np.zeros(4, np.int64)
+        # The env stamps the start footprints at reset; so does the planner's record.
+        kernels.stamp_fleet(st.cov, self._zero, poses, self.half_m, self.res, gains)
+        return st
+
+    def _jumped(self, st: _EnvState, poses: NDArray[np.float64]) -> bool:
+        if st.last_poses is None:
+            return False
+        step = self.speed * self.dt * self.k
+        moved = np.hypot(*(poses[:, :2] - st.last_poses[:, :2]).T)
+        return bool((moved > 2.0 * step + 1.0).any())
+
+    def decide(self, st: _EnvState, poses: NDArray[np.float64],
+               image: NDArray[np.uint8] | None) -> NDArray[np.int64]:
+        """One decision for one env: update the record and value map, search, act."""
+        cfg = self.config
+        if st.last_poses is not None:
+            n_steps = min(self.k, self.n_phys - (st.decision - 1) * self.k)
+            _stamp_decision(st.cov, self._zero, st.last_poses, st.last_actions, max(n_steps, 0), self.speed,
+                            self.yaw_rate, self.dt, self.half_m, self.res)
+        if image is not None:
+            _reveal(np.ascontiguousarray(image, np.uint8), poses, st.prior, st.seen, st.dmg,
+                    st.exp, self.layer_step_m, self.res, self.factor, self.damaged_value)
+        value = _value_map(st.prior, st.cov, st.dmg, st.exp, self.factor, self.radius,
+                           float(cfg.update_strength), float(cfg.coverage_weight))
+        steps_left = max(1, self.n_phys - st.decision * self.k)
+        actions, tail, tail_esc, status, mark_id = plan_step(
+            poses, value, self.plan_res, self.map_w, self.map_h, self.speed, self.yaw_rate,
+            self.dt, self.k, steps_left, int(cfg.depth), int(cfg.beam), self.half_m,
+            self.min_sep, float(cfg.separation_margin_m), float(cfg.border_margin_m),
+            float(cfg.lookahead_m), float(cfg.lookahead_weight), self.esc_dec, st.tail,
+            st.tail_esc, st.has_tail, st.mark, st.mark_id)
+        if status == 2 or status == 3:
+            # Retry without margins before giving up the escape guarantee.
+            a2, t2, e2, s2, mark_id = plan_step(
+                poses, value, self.plan_res, self.map_w, self.map_h, self.speed, self.yaw_rate,
+                self.dt, self.k, steps_left, int(cfg.depth), int(cfg.beam), self.half_m,
+                self.min_sep, 0.0, 0.0, float(cfg.lookahead_m), float(cfg.lookahead_weight),
+                self.esc_dec, st.tail, st.tail_esc, st.has_tail, st.mark, mark_id)
+            if s2 == 0:
+                actions, tail, tail_esc, status = a2, t2, e2, 1
+        self.status_counts[status] += 1
+        st.mark_id = mark_id
+        st.tail, st.tail_esc = tail, tail_esc
+        st.has_tail = status <= 1
+        st.last_poses = poses.copy()
+        st.last_actions = actions.copy()
+        st.decision += 1
+        return actions
+
+    def predict(self, observation: dict[str, NDArray[Any]], state: Any = None,
+                episode_start: NDArray[np.bool_] | None = None,
+                deterministic: bool = True) -> tuple[NDArray[np.int64], None]:
+        """Actions ``(N,)`` for one observation or ``(E, N)`` for a batch (int64).
+
+        Env ``i`` starts a new episode (new prior, empty record) when ``episode_start[i]`` is
+        true, when it has no state yet, or when its poses jumped (a reset nobody flagged).
+        """
+        vec = np.asarray(observation["vector"], np.float64)
+        single = vec.ndim == 1
+        if vec.shape[-1] != 4 * self.n:
+            raise ValueError(f"observation['vector']: expected {4 * self.n} values per env, "
+                             f"got shape {vec.shape}")
+        vec = vec.reshape(1, -1) if single else vec
+        image = observation.get("image")
+        if image is not None:
+            image = np.asarray(image)
+            image = image[None] if single else image
+        n_env = vec.shape[0]
+        if len(self._envs) != n_env:
+            self._envs = [None] * n_env
+        starts = (np.zeros(n_env, bool) if episode_start is None
+                  else np.asarray(episode_start, bool).reshape(n_env))
+        actions = np.ones((n_env, self.n), np.int64)
+        for e in range(n_env):
+            t0 = time.perf_counter()
+            v = vec[e].reshape(self.n, 4)
+            poses = np.stack([v[:, 0] * self.map_w, v[:, 1] * self.map_h,
+                              np.arctan2(v[:, 2], v[:, 3])], axis=1)
+            st = self._envs[e]
+            if st is None or starts[e] or self._jumped(st, poses):
+                st = self._start(e, poses)
+                self._envs[e] = st
+            if st.decision * self.k >= self.n_phys:
+                continue  # the episode is over; the caller ignores this env's action
+            actions[e] = self.decide(st, poses, None if image is None else image[e])
+            self.decision_s.append(time.perf_counter() - t0)
+        return (actions[0] if single else actions), None

@@ -1,0 +1,405 @@
+"""The multi-objective search: space, rejection, storage, front, workers, selection, MLflow."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import optuna
+import pandas as pd
+import pytest
+import yaml
+from optuna.trial import TrialState
+
+from floodrl.config import ConfigError, Hpo, Params, SearchDim, load_params, params_from_dict
+from floodrl.experiment import hpo as H
+from floodrl.experiment.hpo_space import (
+    apply_config,
+    order_violation,
+    param_name,
+    suggest,
+)
+
+REPO = Path(__file__).resolve().parents[2]
+TABLE1 = {
+    "ppo": {"learning_rate": SearchDim(low=1e-5, high=5e-4, log=True),
+            "ent_coef": SearchDim(low=1e-6, high=0.02, log=True)},
+    "reward": {"pixel": SearchDim(low=1e-5, high=5e-4, log=True),
+               "flood": SearchDim(low=0.005, high=0.10, step=0.005),
+               "damaged": SearchDim(low=0.01, high=0.20, step=0.005),
+               "destroyed": SearchDim(low=0.005, high=0.20, step=0.005, above="damaged"),
+               "survival": SearchDim(low=0.0, high=0.10, step=0.005),
+               "crash": SearchDim(low=50.0, high=500.0, step=25.0),
+               "time": SearchDim(low=0.001, high=0.02, log=True),
+               "completion": SearchDim(value=50.0)},
+}
+ORDER = ["flood", "damaged", "destroyed"]
+
+
+def _hpo(**changes: Any) -> Hpo:
+    base = Hpo(space=TABLE1, order=ORDER, heartbeat_interval_s=1, grace_period_s=2,
+               n_startup_trials=2)
+    return dataclasses.replace(base, **changes)
+
+
+# --- Search space and config ----------------------------------------------------------------
+
+
+def test_repo_params_declare_table1() -> None:
+    params = load_params(REPO / "params.yaml")
+    space = params.hpo.space
+    assert space["ppo"]["learning_rate"] == SearchDim(low=1e-5, high=5e-4, log=True)
+    assert space["reward"]["crash"] == SearchDim(low=50.0, high=500.0, step=25.0)
+    assert space["reward"]["completion"].value == 50.0
+    assert space["reward"]["destroyed"].above == "damaged"
+    assert params.hpo.order == ORDER
+
+
+def test_samples_stay_in_table1_and_order_is_enforced() -> None:
+    hpo, params = _hpo(), Params()
+    study = optuna.create_study(directions=["maximize"] * 3,
+                                sampler=optuna.samplers.RandomSampler(seed=0))
+    rejected = 0
+    for _ in range(300):
+        trial = study.ask()
+        config = suggest(trial, hpo, params)
+        r = config["reward"]
+        assert 1e-5 <= config["ppo"]["learning_rate"] <= 5e-4
+        assert 0.005 <= r["flood"] <= 0.10 and 50 <= r["crash"] <= 500
+        assert r["crash"] % 25 == 0 and round(r["flood"] / 0.005, 9) % 1 == 0
+        assert r["completion"] == 50.0
+        increment = trial.params["reward.destroyed_minus_damaged"]
+        assert r["destroyed"] == pytest.approx(r["damaged"] + increment)
+        violated = order_violation(config, hpo, params) > 0
+        assert violated == (not r["flood"] < r["damaged"] < r["destroyed"])
+        if violated:
+            rejected += 1
+        else:
+            assert apply_config(params, config).reward.destroyed == r["destroyed"]
+        study.tell(trial, [0.0, 0.0, 0.0])
+    assert 0 < rejected < 150  # flood >= damaged happens in about a fifth of the box
+    assert param_name("reward", "destroyed", TABLE1["reward"]["destroyed"]) == \
+        "reward.destroyed_minus_damaged"
+
+
+@pytest.mark.parametrize(("section", "message"), [
+    ({"space": {"policy": {"arch": {"value": 1}}}}, "unknown section"),
+    ({"space": {"reward": {"flud": {"low": 0, "high": 1}}}}, "unknown reward parameter"),
+    ({"space": {"reward": {"flood": {"low": 0.2, "high": 0.1}}}}, "low 0.2 > high 0.1"),
+    ({"space": {"reward": {"flood": {"low": 0.0, "high": 0.1, "log": True}}}}, "log sampling"),
+    ({"space": {"reward": {"crash": {"low": -50, "high": 500}}}}, "reward weights are >= 0"),
+    ({"space": {"reward": {"destroyed": {"low": 0, "high": 1, "above": "damaged"}}}},
+     "increment"),
+    ({"space": {"ppo": {"n_steps": {"low": 16.5, "high": 64}}}}, "integer"),
+    ({"order": ["flood", "bogus"]}, "hpo.order.bogus"),
+    ({"space": {"reward": {"flood": {"low": 0.5, "high": 0.6},
+                           "damaged": {"low": 0.1, "high": 0.2}}},
+      "order": ["flood", "damaged"]}, "can never be below"),
+    ({"timesteps": 0}, "hpo.timesteps: must be >= 1"),
+    ({"heartbeat_interval_s": 10, "grace_period_s": 5}, "grace_period_s"),
+])
+def test_bad_hpo_params_name_the_key(section: dict[str, Any], message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        params_from_dict({"hpo": section})
+
+
+def test_storage_urls(tmp_path: Path) -> None:
+    hpo = _hpo()
+    assert H.storage_url(hpo, tmp_path) == f"sqlite:///{tmp_path.resolve()}/hpo/optuna.db"
+    rel = H.storage_url(_hpo(storage="sqlite:///x/s.db"), tmp_path)
+    assert rel == f"sqlite:///{tmp_path.resolve()}/x/s.db"
+    assert H.redact("postgresql://u:secret@127.0.0.1:5/db") == "postgresql://u:***@127.0.0.1:5/db"
+    assert H.sqlalchemy_url("postgresql://u:p@h/db").startswith("postgresql+")
+    with pytest.raises(H.HpoError, match="expected sqlite"):
+        H.make_storage("nonsense", hpo)
+    journal = H.make_storage(str(tmp_path / "j.log"), hpo)
+    assert isinstance(journal, optuna.storages.JournalStorage)
+
+
+# --- The study machinery with a cheap stand-in objective ------------------------------------
+
+
+def _fake_objective(calls: list[Params]) -> H.TrainAndValidate:
+    """Objectives as smooth functions of the sampled weights (no training)."""
+    def run(params: Params, work_dir: Path) -> Mapping[str, float]:
+        calls.append(params)
+        work_dir.mkdir(parents=True, exist_ok=True)
+        r = params.reward
+        return {"discovery": r.damaged * 4, "coverage": 1 - r.flood * 5,
+                "survival_steps": 56 - r.crash / 100, "crash_rate": 0.0}
+    return run
+
+
+def test_search_rejects_out_of_order_samples_and_writes_the_front(tmp_path: Path) -> None:
+    calls: list[Params] = []
+    params = Params()
+    hpo = _hpo(n_trials=8, timesteps=300, eval_every_steps=100)
+    study = H.run_search(params, tmp_path, hpo, _fake_objective(calls), "digest", track=False)
+    complete = study.get_trials(states=(TrialState.COMPLETE,))
+    assert len(complete) == 8 == len(calls)
+    for p in calls:  # every trained sample is ordered, with the trial budget
+        assert p.reward.flood < p.reward.damaged < p.reward.destroyed
+        assert p.train.total_timesteps == 300 and p.train.eval_every_steps == 100
+    for trial in study.get_trials(states=(TrialState.PRUNED,)):
+        assert trial.user_attrs[H.ATTR_REJECTED] and trial.constraints[H.CONSTRAINT] > 0
+    front = H.write_study_reports(study, tmp_path)
+    saved = pd.read_csv(tmp_path / H.FRONT_CSV)
+    assert sorted(saved["number"]) == sorted(t.number for t in study.best_trials)
+    assert {"discovery", "coverage", "survival_steps", "reward.destroyed",
+            "reward.destroyed_minus_damaged", "ppo.learning_rate"} <= set(saved.columns)
+    _assert_non_dominated(front, complete)
+    trials = pd.read_csv(tmp_path / H.TRIALS_CSV)
+    assert len(trials) == len(study.trials)
+    # A re-run with the study complete does nothing; another configuration is refused.
+    H.run_search(params, tmp_path, hpo, _fake_objective(calls), "digest", track=False)
+    assert len(calls) == 8
+    with pytest.raises(H.HpoError, match="another search configuration"):
+        H.run_search(params, tmp_path, dataclasses.replace(hpo, timesteps=301),
+                     _fake_objective(calls), "digest", track=False)
+
+
+def _assert_non_dominated(front: pd.DataFrame, complete: list[Any]) -> None:
+    """The front is exactly the non-dominated set of all completed trials."""
+    values = {t.number: np.array(t.values) for t in complete}
+    expected = {n for n, v in values.items()
+                if not any(np.all(w >= v) and np.any(w > v) for w in values.values())}
+    assert set(front["number"]) == expected
+
+
+def test_rank_front_and_failing_trials_stop_the_worker(tmp_path: Path) -> None:
+    def broken(params: Params, work_dir: Path) -> Mapping[str, float]:
+        raise ValueError("diverged")
+
+    with pytest.raises(H.HpoError, match="3 trials in a row failed.*diverged"):
+        H.run_search(Params(), tmp_path, _hpo(n_trials=5), broken, "d", track=False)
+    trials = [optuna.trial.create_trial(values=v, params={}, distributions={})
+              for v in ([0.5, 0.6, 56], [0.7, 0.5, 40], [0.7, 0.55, 30], [0.1, 0.9, 56])]
+    for number, trial in enumerate(trials):
+        trial.number = number
+    assert [t.number for t in H.rank_front(trials, 3)] == [2, 1, 0]
+
+
+# --- Tiny tiles and a tiny repository -------------------------------------------------------
+
+
+def _write_split(path: Path, tiles: list[Any], split: str) -> None:
+    from floodrl.geo.tiles import TileSet, write_zarr
+    from floodrl.tile import LAYERS
+
+    layers = {name: np.stack([getattr(t, name) for t in tiles]) for name in LAYERS}
+    layers["dem_m"] = np.stack([t.dem_m for t in tiles]).astype(np.float32)
+    damage = [int(np.count_nonzero(t.damage)) for t in tiles]
+    table = pd.DataFrame({
+        "tile_id": [f"{split}-{i}" for i in range(len(tiles))],
+        "x_west": np.arange(len(tiles)) * 1000.0, "y_north": np.full(len(tiles), 1000.0),
+        "class": ["important" if d else "empty" for d in damage], "split": [split] * len(tiles),
+        "damage_px": np.array(damage, np.int64)})
+    write_zarr(TileSet(layers=layers, table=table, crs="EPSG:25832", resolution_m=2.0), path)
+
+
+TINY = {
+    "policy": {"arch": "fast"},
+    "ppo": {"n_steps": 32, "batch_size": 64, "n_epochs": 1},
+    "train": {"total_timesteps": 256, "n_envs": 4, "eval_every_steps": 256, "eval_seeds": 1,
+              "checkpoint_every_steps": 256, "progress_bar": False, "torch_threads": 1,
+              "device": "cpu"},
+    "evaluate": {"n_seeds": 2},
+    "figures": {"dpi": 40},
+}
+
+
+@pytest.fixture(scope="module")
+def tiny_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A repository root with three tiny splits and a params.yaml sized for seconds."""
+    from floodrl.sim.fixtures import make_tile
+
+    root = tmp_path_factory.mktemp("hporoot")
+    tiles = root / "data" / "tiles"
+    _write_split(tiles / "train.zarr", [make_tile("village", seed=s) for s in (1, 2)], "train")
+    _write_split(tiles / "val.zarr", [make_tile("village", seed=3)], "val")
+    _write_split(tiles / "test.zarr", [make_tile("village", seed=4), make_tile("empty", seed=5)],
+                 "test")
+    raw = yaml.safe_load((REPO / "params.yaml").read_text())
+    for section, values in TINY.items():
+        raw.setdefault(section, {}).update(values)
+    raw["hpo"].update({"n_trials": 3, "timesteps": 256, "eval_every_steps": 256, "eval_seeds": 1,
+                       "n_startup_trials": 2, "candidates": 2, "retrain_timesteps": 128,
+                       "heartbeat_interval_s": 1, "grace_period_s": 3})
+    (root / "params.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
+    return root
+
+
+@pytest.fixture(scope="module")
+def mlflow_db(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """A temporary MLflow database (schema created once, before any worker starts)."""
+    import mlflow
+
+    folder = tmp_path_factory.mktemp("mlflow")
+    uri = f"sqlite:///{folder / 'mlflow.db'}"
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("MLFLOW_TRACKING_URI", uri)
+        mlflow.set_tracking_uri(uri)
+        mlflow.create_experiment("floodrl", artifact_location=(folder / "mlruns").as_uri())
+        yield uri
+        mlflow.set_tracking_uri("")
+
+
+def _baseline() -> Any:
+    """The Lawnmower when the planner exists, else a fly-straight stand-in."""
+    try:
+        import floodrl.planners.lawnmower  # noqa: F401
+    except ImportError:
+        class Straight:
+            def predict(self, observation: dict[str, Any], state: Any = None,
+                        episode_start: Any = None, deterministic: bool = True) -> Any:
+                n = len(observation["vector"])
+                return np.ones((n, 3), dtype=np.int64), None
+        return Straight()
+    return None
+
+
+@pytest.mark.slow
+def test_tiny_study_end_to_end(tiny_root: Path, mlflow_db: str) -> None:
+    from mlflow.tracking import MlflowClient
+
+    params = load_params(tiny_root / "params.yaml")
+    hpo = dataclasses.replace(params.hpo, study=f"e2e-{uuid.uuid4().hex[:6]}")
+    out = H.run_hpo(params, tiny_root, hpo, baseline=_baseline())
+    front = pd.read_csv(tiny_root / H.FRONT_CSV)
+    assert len(front) >= 1 and set(H.OBJECTIVES) <= set(front.columns)
+    assert (front["discovery"].between(0, 1)).all() and (front["survival_steps"] <= 56).all()
+    assert (tiny_root / H.FIG4).stat().st_size > 1000
+    selection = out["selection"]
+    assert len(selection["candidates"]) == min(2, len(front))
+    assert selection["chosen"]["trial"] in set(front["number"])
+    assert (tiny_root / H.CHOSEN_MODEL).is_file()
+    episodes = pd.read_csv(tiny_root / H.CANDIDATE_EPISODES)
+    assert "lawnmower" in set(episodes["method"])
+    assert len(episodes) == (len(selection["candidates"]) + 1) * 2 * 2  # methods × tiles × seeds
+    # MLflow: one study run; every completed trial and candidate nested under it.
+    client = MlflowClient(mlflow_db)
+    experiment = client.get_experiment_by_name("floodrl")
+    runs = client.search_runs([experiment.experiment_id],
+                              filter_string=f"tags.optuna_study = '{hpo.study}'")
+    parents = [r for r in runs if r.data.tags.get("stage") == "hpo"]
+    assert len(parents) == 1
+    parent = parents[0].info.run_id
+    trials = [r for r in runs if r.data.tags.get("stage") == "hpo-trial"]
+    assert len(trials) == 3
+    for run in trials:
+        assert run.data.tags["mlflow.parentRunId"] == parent
+        assert {"reward.flood", "ppo.learning_rate", "reward.destroyed"} <= set(run.data.params)
+        assert {"objective/discovery", "objective/coverage",
+                "objective/survival_steps"} <= set(run.data.metrics)
+    candidates = [r for r in runs if r.data.tags.get("stage") == "hpo-candidate"]
+    assert len(candidates) == len(selection["candidates"])
+    assert all(r.data.tags["mlflow.parentRunId"] == parent for r in candidates)
+    assert "chosen_test_discovery" in client.get_run(parent).data.metrics
+
+
+# --- Distributed workers on PostgreSQL ------------------------------------------------------
+
+
+def _worker(root: Path, url: str, study: str, n_trials: int, env: dict[str, str]
+            ) -> subprocess.Popen[bytes]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "pipeline.hpo", "--root", str(root), "--storage", url,
+         "--study", study, "--n-trials", str(n_trials), "--search-only"],
+        cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+
+
+def _finish(proc: subprocess.Popen[bytes], timeout: float = 240) -> str:
+    out, _ = proc.communicate(timeout=timeout)
+    text = out.decode(errors="replace")
+    assert proc.returncode == 0, text[-3000:]
+    return text
+
+
+@pytest.mark.slow
+def test_postgres_workers_share_a_study_and_survive_a_kill(tiny_root: Path,
+                                                           mlflow_db: str) -> None:
+    url = os.environ.get("FLOODRL_TEST_POSTGRES_URL")
+    if not url:
+        pytest.skip("FLOODRL_TEST_POSTGRES_URL unset (start a server with .ci/postgres.sh)")
+    study_name = f"pg-{uuid.uuid4().hex[:8]}"
+    env = {**os.environ, "MLFLOW_TRACKING_URI": mlflow_db, "PYTHONUNBUFFERED": "1"}
+    params = load_params(tiny_root / "params.yaml")
+    hpo = dataclasses.replace(params.hpo, storage=url, study=study_name)
+    storage = H.make_storage(url, hpo)
+    target = 6
+    a = b = None
+    try:
+        # Two workers share one study until it holds `target` completed trials. Worker a is
+        # killed (SIGKILL) in the middle of its second trial; b carries on, fails the stale
+        # trial once its heartbeat is older than the grace period, and runs the retry.
+        study = H.open_study(url, hpo, distributed=True)  # workers join it (load_if_exists)
+        a, b = (_worker(tiny_root, url, study_name, target, env) for _ in range(2))
+        killed = _wait_running(study, a, after_complete=1)
+        a.send_signal(signal.SIGKILL)
+        a.wait(timeout=30)
+        assert study.trials[killed].state == TrialState.RUNNING  # until its heartbeat is stale
+        log_b = _finish(b)
+        trials = study.get_trials()
+        complete = [t for t in trials if t.state == TrialState.COMPLETE]
+        assert len(complete) >= target
+        by_worker = {w: sum(t.user_attrs[H.ATTR_WORKER].endswith(w) for t in complete)
+                     for w in (f":{a.pid}", f":{b.pid}")}
+        assert all(n >= 1 for n in by_worker.values()), (by_worker, log_b[-3000:])
+        assert trials[killed].state == TrialState.FAIL
+        retries = [t for t in trials if t.system_attrs.get("failed_trial") == killed]
+        assert len(retries) == 1 and retries[0].state == TrialState.COMPLETE, log_b[-3000:]
+        assert retries[0].params == trials[killed].params
+        assert retries[0].user_attrs[H.ATTR_WORKER].endswith(f":{b.pid}")
+        # The front b wrote is the non-dominated set of every worker's trials.
+        _assert_non_dominated(pd.read_csv(tiny_root / H.FRONT_CSV), complete)
+        assert optuna.load_study(study_name=study_name, storage=storage).best_trials
+    finally:
+        for proc in (a, b):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+        optuna.delete_study(study_name=study_name, storage=storage)
+
+
+def _wait_running(study: optuna.Study, proc: subprocess.Popen[bytes], after_complete: int,
+                  timeout: float = 180) -> int:
+    """The trial ``proc`` runs once it has completed ``after_complete`` trials and its next
+    trial's training has begun."""
+    deadline = time.monotonic() + timeout
+    mine = f":{proc.pid}"
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, (proc.stdout.read() if proc.stdout else b"").decode()[-3000:]
+        trials = [t for t in study.get_trials(deepcopy=False)
+                  if t.user_attrs.get(H.ATTR_WORKER, "").endswith(mine)]
+        done = sum(t.state == TrialState.COMPLETE for t in trials)
+        running = [t for t in trials
+                   if t.state == TrialState.RUNNING and H.ATTR_RUN in t.user_attrs]
+        if done >= after_complete and running:
+            time.sleep(1.0)  # well inside the training, past a heartbeat
+            return running[0].number
+        time.sleep(0.2)
+    raise AssertionError("the worker never started a trial")
+
+
+def test_cli_rejects_bad_arguments(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.syspath_prepend(str(REPO))
+    from pipeline.hpo import main
+
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump({"hpo": {"n_trials": 2}}))
+    assert main(["--root", str(tmp_path), "--n-trials", "0"]) == 1
+    assert main(["--root", str(tmp_path), "--search-only"]) == 1  # no tiles
+
+
+def test_math_helpers() -> None:
+    assert order_violation({"reward": {"flood": 0.05, "damaged": 0.05, "destroyed": 0.1}},
+                           _hpo(), Params()) > 0
+    assert order_violation({"reward": {}}, _hpo(order=[]), Params()) == -math.inf

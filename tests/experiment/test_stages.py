@@ -1,0 +1,122 @@
+"""The train → evaluate → figures stages end to end on tiny tile stores, into a temp MLflow db."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import mlflow
+import numpy as np
+import pandas as pd
+import pytest
+
+from floodrl.config import Evaluate, Figures, Grid, Params, Ppo, Train
+from floodrl.experiment.common import FIGURE_FILES, METRICS
+from floodrl.experiment.evaluate import ModelFileError, run_evaluate
+from floodrl.experiment.figures import run_figures
+from floodrl.experiment.stats import GROUPS, METRICS as METRIC_NAMES
+from floodrl.experiment.train import run_train
+from floodrl.geo.tiles import TileSet, TileSetError, index_frame, write_tile_index, write_zarr
+from floodrl.sim.fixtures import make_tile
+from floodrl.tile import LAYERS, Tile
+
+TILE_PX = 300
+
+
+def write_stores(root: Path, splits: dict[str, list[tuple[Tile, str]]]) -> None:
+    """Tile stores and index like the tiles stage writes them, from in-memory tiles."""
+    rows = []
+    for split, members in splits.items():
+        tiles = [t for t, _ in members]
+        table = pd.DataFrame({
+            "tile_id": [f"E{i}_N{len(rows) + i}_{split}" for i in range(len(tiles))],
+            "x_west": [1000.0 * (len(rows) + i) for i in range(len(tiles))],
+            "y_north": [5000.0] * len(tiles),
+            "class": [c for _, c in members], "split": [split] * len(tiles),
+            "damage_px": [int(np.count_nonzero(t.damage)) for t in tiles],
+        })
+        rows.extend(table.to_dict("records"))
+        layers = {name: np.stack([getattr(t, name) for t in tiles]) for name in LAYERS}
+        write_zarr(TileSet(layers=layers, table=table, crs="EPSG:25832", resolution_m=2.0),
+                   root / "data" / "tiles" / f"{split}.zarr")
+    write_tile_index(index_frame(pd.DataFrame(rows), TILE_PX * 2.0, "EPSG:25832"),
+                     root / "data" / "tiles" / "index.gpkg")
+
+
+def tiny_params() -> Params:
+    params = Params()
+    return dataclasses.replace(
+        params,
+        grid=Grid(tile_size_m=TILE_PX * 2.0),
+        fleet=dataclasses.replace(params.fleet, horizon_s=12.0),
+        ppo=Ppo(n_steps=32, batch_size=64, n_epochs=1),
+        train=Train(total_timesteps=128, n_envs=4, eval_every_steps=128,
+                    checkpoint_every_steps=128, eval_seeds=1, progress_bar=False,
+                    torch_threads=1, device="cpu"),
+        evaluate=Evaluate(n_seeds=2),
+        figures=Figures(n_spawn_samples=3, dpi=40),
+    )
+
+
+@pytest.fixture(scope="module")
+def repo(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("repo")
+    write_stores(root, {
+        "train": [(make_tile("village", TILE_PX, s), "other") for s in (1, 2)],
+        "val": [(make_tile("village", TILE_PX, 3), "important")],
+        "test": [(make_tile("village", TILE_PX, 4), "important"),
+                 (make_tile("empty", TILE_PX, 5), "empty")],
+    })
+    return root
+
+
+@pytest.mark.slow
+def test_stages_end_to_end(repo: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    uri = f"sqlite:///{repo / 'mlflow.db'}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    params = tiny_params()
+    with pytest.raises(ModelFileError, match="model file not found"):
+        run_evaluate(params, repo)
+    train = run_train(params, repo)
+    assert train["steps"] == 128 and (repo / "models" / "agent.zip").is_file()
+    assert (repo / "reports" / "train" / "history.csv").is_file()
+    summary = run_evaluate(params, repo)
+    saved = json.loads((repo / METRICS).read_text())
+    assert set(saved) == set(GROUPS)
+    for method in ("agent", "lawnmower"):
+        assert set(saved["all"][method]) == set(METRIC_NAMES)
+        assert set(saved["all"][method]["coverage"]) == {"mean", "ci95"}
+    assert saved["empty"]["agent"]["discovery"]["mean"] is None  # NaN: no targets on the tile
+    assert summary["important"]["lawnmower"]["discovery"]["mean"] > 0
+    episodes = pd.read_csv(repo / "reports" / "eval" / "episodes.csv")
+    assert len(episodes) == 2 * 2 * 2
+    curve = pd.read_csv(repo / "reports" / "eval" / "discovery_curve.csv")
+    assert {"t_s", "agent", "agent_lo", "agent_hi", "lawnmower"} <= set(curve.columns)
+    figures = run_figures(params, repo)
+    for name in FIGURE_FILES.values():
+        path = repo / "reports" / "figures" / name
+        assert path.is_file() and path.stat().st_size > 1000, name
+    assert set(figures) == set(FIGURE_FILES)
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    for stage in ("train", "evaluate", "figures"):
+        record = json.loads((repo / "reports" / "mlflow" / f"{stage}.json").read_text())
+        run = client.get_run(record["run_id"])
+        assert run.data.tags["stage"] == stage and run.info.status == "FINISHED"
+        assert run.data.params["fleet.n_drones"] == "3"
+    evaluate_run = client.get_run(
+        json.loads((repo / "reports" / "mlflow" / "evaluate.json").read_text())["run_id"])
+    assert "all/agent/discovery" in evaluate_run.data.metrics
+    artifacts = {a.path for a in client.list_artifacts(evaluate_run.info.run_id, "eval")}
+    assert "eval/metrics.json" in artifacts
+
+
+def test_a_store_of_another_grid_is_refused(repo: Path) -> None:
+    params = dataclasses.replace(tiny_params(), grid=Grid(tile_size_m=1000.0))
+    with pytest.raises(TileSetError, match="another grid"):
+        run_evaluate(params, repo)
+
+
+def test_missing_tile_store(tmp_path: Path) -> None:
+    with pytest.raises(TileSetError, match="not found"):
+        run_train(tiny_params(), tmp_path)

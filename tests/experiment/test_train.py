@@ -1,0 +1,134 @@
+"""PPO training on tiny tiles: MLflow curves, best-model keeping, checkpoint resume, bad params."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import mlflow
+import pytest
+
+from floodrl.config import ConfigError, Params, Ppo, Reward, Train, apply_profile, from_dict
+from floodrl.experiment.evaluate import load_agent
+from floodrl.experiment.tracking import stage_run
+from floodrl.experiment.train import STATE_FILE, fingerprint, is_better, train_agent
+from floodrl.planners.lawnmower import LawnmowerPlanner
+from floodrl.sim.fixtures import make_tile
+
+TILE_PX = 300  # 600 m tiles keep episodes short and the formation spawn feasible
+
+
+def tiny_params(**train: object) -> Params:
+    params = Params()
+    return dataclasses.replace(
+        params,
+        fleet=dataclasses.replace(params.fleet, horizon_s=12.0),
+        ppo=Ppo(n_steps=32, batch_size=64, n_epochs=1),
+        train=Train(**{"total_timesteps": 256, "n_envs": 4, "eval_every_steps": 128,
+                       "checkpoint_every_steps": 128, "eval_seeds": 1, "progress_bar": False,
+                       "torch_threads": 1, "device": "cpu", **train}),  # type: ignore[arg-type]
+    )
+
+
+@pytest.fixture(scope="module")
+def tiles() -> tuple[list, list]:  # type: ignore[type-arg]
+    train = [make_tile("village", TILE_PX, seed) for seed in (1, 2)]
+    val = [make_tile("village", TILE_PX, 3), make_tile("empty", TILE_PX, 4)]
+    return train, val
+
+
+@pytest.mark.slow
+def test_tiny_training_logs_curves_to_mlflow(tmp_path: Path, tiles: tuple[list, list],
+                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    params = tiny_params()
+    model_path = tmp_path / "models" / "agent.zip"
+    baseline = LawnmowerPlanner(params.fleet, params.sensor, TILE_PX * 2.0)
+    with stage_run("train", {"train": dataclasses.asdict(params.train)}, tmp_path,
+                   "synthetic") as run:
+        result = train_agent(*tiles, params, model_path, tmp_path / "ckpt", baseline=baseline)
+    assert result.num_timesteps == 256 and result.resumed_from == 0
+    assert [row["step"] for row in result.history] == [128.0, 256.0]
+    assert result.best in result.history
+    assert set(result.baseline) >= {"coverage", "discovery", "crash_rate"}
+    agent = load_agent(model_path)
+    assert agent.observation_space["image"].shape == (12, 96, 96)
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    metrics = client.get_run(run.info.run_id).data.metrics
+    for key in ("val/discovery", "val/coverage", "val/crash_rate", "train/value_loss",
+                "train/policy_gradient_loss", "time/steps_per_s", "episode/coverage",
+                "rollout/ep_rew_mean", "val_lawnmower/coverage"):
+        assert key in metrics, key
+    assert len(client.get_metric_history(run.info.run_id, "val/discovery")) == 2
+
+
+class _Killed(Exception):
+    pass
+
+
+@pytest.mark.slow
+def test_an_interrupted_run_resumes_from_its_checkpoint(tmp_path: Path,
+                                                        tiles: tuple[list, list]) -> None:
+    params = tiny_params()
+    ckpt = tmp_path / "ckpt"
+
+    def kill(row: dict[str, float]) -> None:
+        raise _Killed  # as if the process died right after the first checkpoint
+
+    with pytest.raises(_Killed):
+        train_agent(*tiles, params, tmp_path / "agent.zip", ckpt, on_validation=kill)
+    assert (ckpt / STATE_FILE).is_file() and not (tmp_path / "agent.zip").exists()
+    result = train_agent(*tiles, params, tmp_path / "agent.zip", ckpt)
+    assert result.resumed_from == 128
+    assert result.num_timesteps == 256
+    assert [row["step"] for row in result.history] == [128.0, 256.0]
+    # The finished run is a no-op to repeat; another configuration starts afresh.
+    again = train_agent(*tiles, params, tmp_path / "agent.zip", ckpt)
+    assert again.resumed_from == 256 and again.num_timesteps == 256
+    other = dataclasses.replace(params, reward=dataclasses.replace(params.reward, crash=300.0))
+    assert fingerprint(other, *tiles) != fingerprint(params, *tiles)
+    fresh = train_agent(*tiles, other, tmp_path / "agent.zip", ckpt)
+    assert fresh.resumed_from == 0
+
+
+def test_is_better_prefers_safe_then_discovering() -> None:
+    safe = {"crash_rate": 0.0, "discovery": 0.5, "coverage": 0.6}
+    risky = {"crash_rate": 0.5, "discovery": 0.9, "coverage": 0.7}
+    assert is_better(safe, None, 0.05)
+    assert is_better(safe, risky, 0.05) and not is_better(risky, safe, 0.05)
+    assert is_better({**safe, "discovery": 0.6}, safe, 0.05)
+    assert is_better({**risky, "crash_rate": 0.25}, risky, 0.05)
+    no_targets = {"crash_rate": 0.0, "discovery": float("nan"), "coverage": 0.7}
+    assert is_better(no_targets, {**no_targets, "coverage": 0.6}, 0.05)
+
+
+def test_params_out_of_range_are_refused() -> None:
+    with pytest.raises(ConfigError, match="train.total_timesteps"):
+        from_dict(Train, {"total_timesteps": 0}, "train")
+    with pytest.raises(ConfigError, match="reward.crash"):
+        from_dict(Reward, {"crash": -500.0}, "reward")
+    with pytest.raises(ConfigError, match="reward.time"):
+        from_dict(Reward, {"time": -0.1}, "reward")
+    with pytest.raises(ConfigError, match="ppo.n_steps"):
+        from_dict(Ppo, {"n_steps": 0}, "ppo")
+    with pytest.raises(ConfigError, match="ppo.learning_rate"):
+        from_dict(Ppo, {"learning_rate": 0.0}, "ppo")
+    with pytest.raises(ConfigError, match="train.device"):
+        from_dict(Train, {"device": "tpu"}, "train")
+
+
+def test_profiles_apply_on_top_of_the_sections() -> None:
+    params = dataclasses.replace(Params(), profile="paper", profiles={
+        "quick": {}, "paper": {"policy": {"arch": "paper"}, "train": {"total_timesteps": 10**6}}})
+    applied = apply_profile(params)
+    assert applied.policy.arch == "paper" and applied.train.total_timesteps == 10**6
+    assert applied.ppo == params.ppo
+    assert apply_profile(dataclasses.replace(params, profile="quick")).policy.arch == "fast"
+    with pytest.raises(ConfigError, match="unknown profile"):
+        apply_profile(dataclasses.replace(params, profile="huge"))
+    with pytest.raises(ConfigError, match="profiles.paper.reward"):
+        apply_profile(dataclasses.replace(params, profiles={"paper": {"reward": {"crash": 1.0}}}))
+    with pytest.raises(ConfigError, match="train.total_timesteps"):
+        apply_profile(dataclasses.replace(params, profiles={
+            "paper": {"train": {"total_timesteps": 0}}}))

@@ -1,0 +1,121 @@
+"""Shapes and weight sharing of the late-fusion extractors."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3 import PPO
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from floodrl.policy import policy_kwargs
+from floodrl.policy.extractors import PAPER_SPEC, LateFusionExtractor
+
+
+def _space(n_drones: int = 3, crop: int = 96) -> gym.spaces.Dict:
+    return gym.spaces.Dict({
+        "image": gym.spaces.Box(0, 255, (4 * n_drones, crop, crop), np.uint8),
+        "vector": gym.spaces.Box(-1.0, 1.0, (4 * n_drones,), np.float32),
+    })
+
+
+def _batch(batch: int, n_drones: int = 3, crop: int = 96) -> dict[str, th.Tensor]:
+    gen = th.Generator().manual_seed(0)
+    return {"image": th.rand(batch, 4 * n_drones, crop, crop, generator=gen),
+            "vector": th.rand(batch, 4 * n_drones, generator=gen)}
+
+
+def test_paper_extractor_has_the_papers_sizes() -> None:
+    extractor = LateFusionExtractor(_space(), "paper")
+    assert extractor.spec == PAPER_SPEC
+    assert extractor.n_drones == 3
+    assert extractor.cnn_map_dim == 256 * 6 * 6
+    assert extractor.per_drone_dim == 512 + 64 == 576
+    assert extractor.fleet_dim == 1728
+    assert extractor.features_dim == 512
+    with th.no_grad():
+        per_drone = extractor.encode_drones(_batch(2))
+        features = extractor(_batch(2))
+    assert per_drone.shape == (2, 3, 576)
+    assert features.shape == (2, 512)
+    # The CNN part of a drone's embedding is 512 wide: 256 channels x 6 x 6 flattened into it.
+    cnn_out = extractor.cnn(th.zeros(1, 4, 96, 96))
+    assert cnn_out.shape == (1, 9216)
+    assert extractor.cnn_head(cnn_out).shape == (1, 512)
+    fusion_sizes = [m.out_features for m in extractor.fusion if isinstance(m, th.nn.Linear)]
+    assert fusion_sizes == [1024, 512]
+    assert extractor.fusion[0].in_features == 1728
+
+
+def test_fast_extractor_shapes_and_size() -> None:
+    fast = LateFusionExtractor(_space(), "fast")
+    paper = LateFusionExtractor(_space(), "paper")
+    with th.no_grad():
+        assert fast(_batch(4)).shape == (4, fast.features_dim)
+    n_fast = sum(p.numel() for p in fast.parameters())
+    n_paper = sum(p.numel() for p in paper.parameters())
+    assert n_fast * 10 < n_paper
+
+
+@pytest.mark.parametrize("arch", ["paper", "fast"])
+def test_weights_are_shared_across_drones(arch: str) -> None:
+    extractor = LateFusionExtractor(_space(), arch)
+    obs = _batch(2)
+    order = [2, 0, 1]
+    permuted = {
+        "image": obs["image"].reshape(2, 3, 4, 96, 96)[:, order].reshape(2, 12, 96, 96),
+        "vector": obs["vector"].reshape(2, 3, 4)[:, order].reshape(2, 12),
+    }
+    with th.no_grad():
+        a = extractor.encode_drones(obs)
+        b = extractor.encode_drones(permuted)
+    th.testing.assert_close(a[:, order], b)
+
+
+def test_other_fleet_sizes_and_crops() -> None:
+    extractor = LateFusionExtractor(_space(n_drones=2, crop=64), "fast")
+    assert extractor.n_drones == 2
+    with th.no_grad():
+        assert extractor(_batch(3, n_drones=2, crop=64)).shape == (3, extractor.features_dim)
+
+
+def test_bad_spaces_and_arch_are_refused() -> None:
+    with pytest.raises(ValueError, match="unknown architecture"):
+        LateFusionExtractor(_space(), "huge")
+    with pytest.raises(ValueError, match="4 per drone"):
+        LateFusionExtractor(gym.spaces.Dict({
+            "image": gym.spaces.Box(0, 255, (5, 96, 96), np.uint8),
+            "vector": gym.spaces.Box(-1, 1, (4,), np.float32)}), "fast")
+    with pytest.raises(ValueError, match="Dict"):
+        LateFusionExtractor(gym.spaces.Box(0, 255, (12, 96, 96), np.uint8), "fast")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="policy.arch"):
+        policy_kwargs("huge")
+
+
+class _ToyFleetEnv(gym.Env):  # type: ignore[type-arg]
+    """Random observations in the fleet's spaces, for building SB3 policies."""
+
+    observation_space = _space()
+    action_space = gym.spaces.MultiDiscrete([3, 3, 3])
+
+    def reset(self, *, seed=None, options=None):  # type: ignore[no-untyped-def]
+        super().reset(seed=seed)
+        return self.observation_space.sample(), {}
+
+    def step(self, action):  # type: ignore[no-untyped-def]
+        return self.observation_space.sample(), 0.0, False, False, {}
+
+
+@pytest.mark.parametrize("arch", ["paper", "fast"])
+def test_ppo_policy_heads_read_the_fused_features(arch: str) -> None:
+    model = PPO("MultiInputPolicy", DummyVecEnv([_ToyFleetEnv]), n_steps=8, batch_size=8,
+                policy_kwargs=policy_kwargs(arch), device="cpu")
+    extractor = model.policy.features_extractor
+    assert isinstance(extractor, LateFusionExtractor)
+    assert model.policy.action_net.in_features == extractor.features_dim
+    assert model.policy.action_net.out_features == 9  # three heads of three actions
+    assert model.policy.value_net.in_features == extractor.features_dim
+    obs = _ToyFleetEnv.observation_space.sample()
+    action, _ = model.predict({k: v[None] for k, v in obs.items()}, deterministic=True)
+    assert action.shape == (1, 3)
