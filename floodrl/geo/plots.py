@@ -58,7 +58,7 @@ def plot_tile_layers(tile: Tile, path: Path, title: str | None = None) -> Path:
         extent=extent,
         interpolation="nearest",
     )
-    right.set_title("Flood ground truth (blue) and damage grade (yellow → red)")
+    right.set_title("Flood ground truth (blue), damage grade (yellow → red)", fontsize=10)
     for axis in (left, right):
         axis.set_xlabel("x (m)")
         axis.set_ylabel("y (m)")
