@@ -37,13 +37,9 @@ stages:
       - evaluate
       - figures.dpi
     outs:
-      - reports/hpo/pareto_front.csv:
-          cache: false
       - reports/hpo/trials.csv:
           cache: false
       - reports/hpo/candidates_episodes.csv:
-          cache: false
-      - reports/hpo/fig4_candidates.png:
           cache: false
       - reports/hpo/mlflow.json:
           cache: false
@@ -51,5 +47,11 @@ stages:
     metrics:
       - reports/hpo/selection.json:
           cache: false
-plots:
-  - reports/hpo/fig4_candidates.png
+    plots:
+      - reports/hpo/pareto_front.csv:
+          cache: false
+          template: scatter
+          x: coverage
+          y: discovery
+      - reports/hpo/fig4_candidates.png:
+          cache: false

@@ -253,17 +253,21 @@ def search_fingerprint(params: Params, hpo: Hpo, tiles_digest: str) -> str:
     """Hash of everything a trial's result depends on besides its sample.
 
     Workers and re-runs join a study only with the same fingerprint, so one study never mixes
-    trials of different budgets, environments, tiles or search spaces.
+    trials of different budgets, environments, tiles or search spaces. Searched parameters and
+    machine settings (device, threads, progress bar) are left out.
     """
+    def unsearched(section: str) -> dict[str, Any]:
+        values = dataclasses.asdict(getattr(params, section))
+        return {k: v for k, v in values.items() if k not in hpo.space.get(section, {})}
+
     search = {
         "space": {s: {k: dataclasses.asdict(d) for k, d in dims.items()}
                   for s, dims in hpo.space.items()},
         "order": list(hpo.order),
         "budget": [hpo.timesteps, hpo.eval_every_steps, hpo.eval_seeds],
         "objectives": list(OBJECTIVES),
-        "env": {name: dataclasses.asdict(getattr(params, name))
-                for name in ("fleet", "sensor", "observation", "spawn", "reward", "policy",
-                             "ppo")},
+        "env": {name: unsearched(name) for name in ("fleet", "sensor", "observation", "spawn",
+                                                    "reward", "policy", "ppo")},
         "train": {k: v for k, v in dataclasses.asdict(params.train).items()
                   if k in ("n_envs", "seed", "max_crash_rate")},
         "tiles": tiles_digest,
@@ -443,7 +447,7 @@ class TrialObjective:
             # The run of the trial this one repeats died with its worker.
             try:
                 MlflowClient().set_terminated(stale, status="KILLED")
-            except Exception:  # noqa: BLE001 - best effort on another tracking server
+            except Exception:  # best effort: the run may live on another tracking server
                 log.debug("could not mark MLflow run %s killed", stale)
         tags = {"stage": "hpo-trial", "optuna_study": trial.study.study_name,
                 "optuna_trial": str(trial.number), "worker": self.worker}
@@ -625,8 +629,8 @@ def run_selection(params: Params, root: Path, hpo: Hpo, study: optuna.Study,
     """
     import mlflow
 
-    from floodrl.experiment import figures
     from floodrl.experiment.evaluate import load_agent, run_episodes
+    from floodrl.experiment.hpo_figure import fig4_candidates
     from floodrl.experiment.stats import summarize
     from floodrl.experiment.tracking import log_metrics, write_json_atomic
     from floodrl.experiment.train import is_better, train_agent
@@ -683,9 +687,8 @@ def run_selection(params: Params, root: Path, hpo: Hpo, study: optuna.Study,
                          tile_classes=tile_classes, deterministic=params.evaluate.deterministic)
     _write_csv(table.rows, Path(root) / CANDIDATE_EPISODES)
     summary = summarize(table.rows, params.evaluate.confidence)
-    figures.fig4_discovery_vs_coverage(table.rows, params.evaluate.confidence,
-                                       Path(root) / FIG4, params.figures.dpi,
-                                       chosen=chosen["method"])
+    fig4_candidates(table.rows, chosen["method"], Path(root) / FIG4,
+                    params.evaluate.confidence, params.figures.dpi)
     chosen_model = Path(root) / CHOSEN_MODEL
     chosen_model.parent.mkdir(parents=True, exist_ok=True)
     tmp = chosen_model.with_name(f".{chosen_model.stem}.tmp.zip")

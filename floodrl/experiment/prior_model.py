@@ -190,6 +190,8 @@ class PriorModel:
         train_tiles: Ids of the tiles it was fitted on.
         report: Fit statistics (sample sizes, base rate, out-of-fold AUC) and, after
             :func:`fit_prior_model` with validation tiles, the validation metrics.
+        columns: Feature columns the classifier uses (those not constant over the training
+            sample; a constant column carries nothing), or None for all.
     """
 
     config: PriorMap
@@ -198,11 +200,14 @@ class PriorModel:
     calibrator: Any = None
     train_tiles: list[str] = field(default_factory=list)
     report: dict[str, Any] = field(default_factory=dict)
+    columns: list[int] | None = None
 
     def predict_proba(self, features: NDArray[np.float32]) -> NDArray[np.float32]:
         """Calibrated damage probabilities of feature rows ``(M, F)`` -> ``(M,)`` float32."""
         if features.shape[0] == 0:
             return np.zeros(0, np.float32)
+        if self.columns is not None:
+            features = features[:, self.columns]
         raw = self.classifier.predict_proba(features)[:, 1]
         if self.calibrator is not None:
             raw = self.calibrator.predict(raw)
@@ -281,12 +286,17 @@ def fit_prior_model(train_tiles: Sequence[Tile], config: PriorMap, min_grade: in
         raise ValueError("prior model: the training tiles need both damaged and undamaged "
                          f"pixels (grade >= {min_grade}); got "
                          f"{int(y_all.sum())} damaged of {len(y_all)} sampled")
+    names = feature_names(config)
+    columns = [i for i in range(x_all.shape[1]) if _varies(x_all[:, i])]
+    if not columns:
+        raise ValueError("prior model: every feature is constant over the training tiles")
+    x_all = x_all[:, columns]
     report: dict[str, Any] = {
         "n_train_tiles": len(train_tiles),
         "n_samples": int(len(y_all)),
         "n_positive_samples": int(y_all.sum()),
         "base_rate": float(np.sum(w_all * y_all) / np.sum(w_all)),
-        "features": list(feature_names(config)),
+        "features": [names[i] for i in columns],
         "model": config.model,
         "calibration": config.calibration,
     }
@@ -319,10 +329,17 @@ def fit_prior_model(train_tiles: Sequence[Tile], config: PriorMap, min_grade: in
     classifier = _fit(_make_classifier(config, seed), x_all, y_all, w_all)
     model = PriorModel(config=config, min_grade=min_grade, classifier=classifier,
                        calibrator=calibrator, train_tiles=[t.tile_id for t in train_tiles],
-                       report=report)
+                       report=report, columns=columns)
     if val_tiles:
         model.report["val"] = evaluate_prior(model, val_tiles)
     return model
+
+
+def _varies(column: NDArray[np.float32]) -> bool:
+    """Whether a feature column takes more than one value (NaN counts as a value)."""
+    finite = column[np.isfinite(column)]
+    n_values = (np.unique(finite).size if finite.size else 0) + int(finite.size < column.size)
+    return n_values > 1
 
 
 def _ece(y: NDArray[np.bool_], p: NDArray[np.float64], n_bins: int = 10) -> float:

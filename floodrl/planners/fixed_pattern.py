@@ -39,7 +39,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from floodrl.config import Fleet, FixedPattern, Reward, Sensor, Spawn
+from floodrl.config import FixedPattern, Fleet, Reward, Sensor, Spawn
 from floodrl.sim import kernels
 from floodrl.sim.spawn import EDGES, gaussian_formation
 from floodrl.tile import Tile
@@ -463,7 +463,8 @@ class FixedPatternPlanner:
         plan: The fitted plan.
         fleet, sensor: The physics (must match the plan's fleet size).
         map_size_m: Edge of the square map, metres (must match the plan's).
-        config: Safety margins of the check made at the first decision.
+        config: Safety margins of the check made at the first decision (default settings when
+            None).
         res: Pixel size of the tiles, metres.
 
     Raises:
@@ -471,7 +472,8 @@ class FixedPatternPlanner:
     """
 
     def __init__(self, plan: FixedPatternPlan, fleet: Fleet, sensor: Sensor, map_size_m: float,
-                 config: FixedPattern = FixedPattern(), res: float = 2.0) -> None:
+                 config: FixedPattern | None = None, res: float = 2.0) -> None:
+        config = FixedPattern() if config is None else config
         self.physics = Physics.of(fleet, sensor)
         if plan.schedules.ndim != 3 or plan.schedules.shape[1] != self.physics.n_drones:
             raise ValueError(f"fixed_pattern plan: schedules of shape {plan.schedules.shape} "
@@ -494,29 +496,36 @@ class FixedPatternPlanner:
         self.chosen: list[int] = []
 
     def start(self, poses: NDArray[np.float64]) -> tuple[NDArray[np.int64], int]:
-        """The world-frame ``(N, n_dec)`` schedule for an episode starting at ``poses``, and the
-        index of the library entry used (−1 when none was safe and the widest margin won)."""
+        """The world-frame ``(N, n_dec)`` schedule for an episode starting at ``poses``.
+
+        Returns:
+            The schedule and where it came from: the library index of the first entry safe from
+            ``poses``; ``L`` (the library size) for the fitted layout flown from ``poses`` when
+            no entry is safe; −1 when nothing is and the entry with the widest margin is flown.
+        """
         turns = entry_turns(poses)
         canon = rotate_poses(poses, turns, self.size_m)
         rank = np.argsort(np.argsort(canon[:, 0], kind="stable"), kind="stable")
-        lib = self.plan.schedules.astype(np.int64)
         # Schedules are indexed by rank; drone d flies row rank[d].
-        per_drone = lib[:, rank, :]
+        per_drone = self.plan.schedules.astype(np.int64)[:, rank, :]
         results = fly(canon[None], per_drone, self.physics, self.shape, self.res)[:, 0]
-        ok = safe(results[:, None], self.physics, self.config.border_margin_m,
-                  self.config.separation_margin_m)[:, 0]
+        ok = self._safe(results)
         if ok.any():
             index = int(np.flatnonzero(ok)[0])
-        elif self.plan.layout is not None:
+            return per_drone[index], index
+        if self.plan.layout is not None:
             fallback = self._layout_schedule(poses)
             res = fly(poses[None], fallback[None], self.physics, self.shape, self.res)[0]
-            if safe(res[:, None], self.physics, self.config.border_margin_m,
-                    self.config.separation_margin_m)[0, 0]:
-                return fallback, len(lib)
-            index = self._widest(results)
-        else:
-            index = self._widest(results)
-        return per_drone[index if index >= 0 else -1 - index], (index if index >= 0 else -1)
+            if self._safe(res)[0]:
+                return fallback, len(per_drone)
+        sep = (results[:, 3] - self.physics.min_sep if self.physics.n_drones > 1
+               else np.full(len(results), np.inf))
+        margin = np.where(results[:, 4] == 0, np.minimum(results[:, 2], sep), -np.inf)
+        return per_drone[int(np.argmax(margin))], -1
+
+    def _safe(self, results: NDArray[np.float64]) -> NDArray[np.bool_]:
+        return safe(results, self.physics, self.config.border_margin_m,
+                    self.config.separation_margin_m)
 
     def _layout_schedule(self, poses: NDArray[np.float64]) -> NDArray[np.int64]:
         """The fitted Lawnmower layout's actions from ``poses`` (world frame)."""
@@ -527,15 +536,6 @@ class FixedPatternPlanner:
         lawn = TunedLawnmower(self.fleet, self.sensor, self.size_m, turn, offset, strips)
         px = int(round(self.size_m / self.tile_res))
         return schedule_of(lawn, poses, self.fleet, self.sensor, px, self.tile_res)
-
-    def _widest(self, results: NDArray[np.float64]) -> int:
-        """``-1 - index`` of the library entry with the widest safety margin."""
-        if True:
-            sep = results[:, 3] - self.physics.min_sep if self.physics.n_drones > 1 else (
-                np.full(len(results), np.inf))
-            margin = np.minimum(results[:, 2], sep)
-            margin = np.where(results[:, 4] == 0, margin, -np.inf)
-            return -1 - int(np.argmax(margin))
 
     def predict(self, observation: dict[str, NDArray[Any]], state: Any = None,
                 episode_start: NDArray[np.bool_] | None = None,

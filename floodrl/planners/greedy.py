@@ -580,7 +580,7 @@ class GreedyPlanner:
     Args:
         fleet, sensor, observation: Environment sections (physics, footprint, crop size).
         map_size_m: Map edge (square) or ``(map_w, map_h)``, metres.
-        config: Search settings (``baselines.greedy``).
+        config: Search settings (``baselines.greedy``; defaults when None).
         prior_for: Hook ``prior_for(env_index) -> (H, W)`` damage probabilities of the tile env
             ``env_index`` of the batch is playing, called at the first decision of each episode.
             Only the static layers may go into it (the baselines module builds it from the prior
@@ -595,11 +595,12 @@ class GreedyPlanner:
     """
 
     def __init__(self, fleet: Fleet, sensor: Sensor, observation: Observation,
-                 map_size_m: float | tuple[float, float], config: Greedy = Greedy(),
+                 map_size_m: float | tuple[float, float], config: Greedy | None = None,
                  prior_for: PriorHook | None = None, res: float = 2.0, min_grade: int = 1,
                  uniform_prior: float = 0.0) -> None:
         from floodrl.sim.env import GRADE_VALUES
 
+        config = Greedy() if config is None else config
         if isinstance(map_size_m, tuple):
             self.map_w, self.map_h = float(map_size_m[0]), float(map_size_m[1])
         else:
@@ -674,8 +675,8 @@ class GreedyPlanner:
         cfg = self.config
         if st.last_poses is not None:
             n_steps = min(self.k, self.n_phys - (st.decision - 1) * self.k)
-            _stamp_decision(st.cov, self._zero, st.last_poses, st.last_actions, max(n_steps, 0), self.speed,
-                            self.yaw_rate, self.dt, self.half_m, self.res)
+            _stamp_decision(st.cov, self._zero, st.last_poses, st.last_actions, max(n_steps, 0),
+                            self.speed, self.yaw_rate, self.dt, self.half_m, self.res)
         if image is not None:
             _reveal(np.ascontiguousarray(image, np.uint8), poses, st.prior, st.seen, st.dmg,
                     st.exp, self.layer_step_m, self.res, self.factor, self.damaged_value)
@@ -731,16 +732,17 @@ class GreedyPlanner:
                   else np.asarray(episode_start, bool).reshape(n_env))
         actions = np.ones((n_env, self.n), np.int64)
         for e in range(n_env):
-            t0 = time.perf_counter()
             v = vec[e].reshape(self.n, 4)
             poses = np.stack([v[:, 0] * self.map_w, v[:, 1] * self.map_h,
                               np.arctan2(v[:, 2], v[:, 3])], axis=1)
             st = self._envs[e]
             if st is None or starts[e] or self._jumped(st, poses):
+                # Episode setup (the prior map of the tile) is not part of a decision's time.
                 st = self._start(e, poses)
                 self._envs[e] = st
             if st.decision * self.k >= self.n_phys:
                 continue  # the episode is over; the caller ignores this env's action
+            t0 = time.perf_counter()
             actions[e] = self.decide(st, poses, None if image is None else image[e])
             self.decision_s.append(time.perf_counter() - t0)
         return (actions[0] if single else actions), None

@@ -17,8 +17,8 @@ observation's pose vector) in the simulator on a blank tile — the Lawnmower ig
 candidate's path depends on the spawn only and is cached per spawn — and the candidate that keeps
 the safety margins, covers at most ``max_coverage_loss`` of the tile less than the plain
 Lawnmower from that spawn, and sweeps the most *expected damage* ``Σ prior`` over the cells it
-covers is flown, replaying its actions. The plain Lawnmower is one of the candidates (turn 0, offset 0,
-identity assignment), so on the prior's expectation the fitted one never does worse.
+covers is flown, replaying its actions. The plain Lawnmower is one of the candidates (turn 0,
+offset 0, identity assignment), so on the prior's expectation the fitted one never does worse.
 """
 
 from __future__ import annotations
@@ -182,7 +182,8 @@ class PriorLawnmowerPlanner:
     Args:
         fleet, sensor: The physics.
         map_size_m: Map edge (square) or ``(map_w, map_h)``, metres.
-        config: Candidate grid and safety margins (``baselines.prior_lawnmower``).
+        config: Candidate grid and safety margins (``baselines.prior_lawnmower``; defaults
+            when None).
         prior_for: Hook ``prior_for(env_index) -> (H, W)`` damage probabilities of the tile that
             env plays, called at the first decision of each episode (static layers only).
             Without it the prior is uniform: the layout with the most coverage wins.
@@ -192,8 +193,9 @@ class PriorLawnmowerPlanner:
     """
 
     def __init__(self, fleet: Fleet, sensor: Sensor, map_size_m: float | tuple[float, float],
-                 config: PriorLawnmower = PriorLawnmower(), prior_for: PriorHook | None = None,
+                 config: PriorLawnmower | None = None, prior_for: PriorHook | None = None,
                  res: float = 2.0, cache_size: int = 64) -> None:
+        config = PriorLawnmower() if config is None else config
         if isinstance(map_size_m, tuple):
             self.map_w, self.map_h = float(map_size_m[0]), float(map_size_m[1])
         else:

@@ -340,19 +340,30 @@ def _crop_frame(x: float, y: float, c: float, s: float, step_m: float, res: floa
 
 
 @njit(cache=True)
-def _inside(row0: float, col0: float, dri: float, dci: float, drj: float, dcj: float, p: int,
-            h_px: int, w_px: int) -> bool:
-    """Whether every sample of the crop falls inside the grid (checked at the four corners;
-    the sample set is convex)."""
-    q = p - 1
-    for ci in (0, q):
-        for cj in (0, q):
-            r = row0 + ci * dri + cj * drj
-            cl = col0 + ci * dci + cj * dcj
-            # The margin keeps the loop's differently rounded sums strictly inside.
-            if not (r >= 1e-6 and r < h_px - 1e-6 and cl >= 1e-6 and cl < w_px - 1e-6):
-                return False
-    return True
+def _span(a: float, da: float, lim: int, p: int) -> tuple[int, int]:
+    """Integers ``j`` in ``[0, p)`` with ``0 <= a + j·da < lim``, as ``[j0, j1]`` (empty when
+    ``j0 > j1``).
+
+    The real interval is found in closed form, then its ends are settled with the very float
+    expression the sampling loops use (monotone in ``j``), so the loops need no per-pixel test.
+    """
+    if da == 0.0:
+        if 0.0 <= a < lim:
+            return 0, p - 1
+        return 0, -1
+    t0 = -a / da
+    t1 = (lim - a) / da
+    if da < 0.0:
+        t0, t1 = t1, t0
+    j0 = int(math.floor(min(max(t0, -1.0), float(p)))) - 1
+    j1 = int(math.ceil(min(max(t1, -1.0), float(p)))) + 1
+    j0 = max(j0, 0)
+    j1 = min(j1, p - 1)
+    while j0 <= j1 and not (0.0 <= a + j0 * da < lim):
+        j0 += 1
+    while j1 >= j0 and not (0.0 <= a + j1 * da < lim):
+        j1 -= 1
+    return j0, j1
 
 
 @njit(cache=True)
@@ -361,33 +372,29 @@ def _crop_layers(lay: NDArray[np.uint8], frame: tuple[float, float, float, float
     row0, col0, dri, dci, drj, dcj = frame
     h_px, w_px = lay.shape[0], lay.shape[1]
     p = o0.shape[0]
-    if _inside(row0, col0, dri, dci, drj, dcj, p, h_px, w_px):
-        for i in range(p):
-            ri = row0 + i * dri
-            ci = col0 + i * dci
-            for j in range(p):
-                r = int(ri + j * drj)
-                cc = int(ci + j * dcj)
-                o0[i, j] = lay[r, cc, 0]
-                o1[i, j] = lay[r, cc, 1]
-                o2[i, j] = lay[r, cc, 2]
-        return
     for i in range(p):
         ri = row0 + i * dri
         ci = col0 + i * dci
-        for j in range(p):
-            rf = ri + j * drj
-            cf = ci + j * dcj
-            if rf >= 0.0 and rf < h_px and cf >= 0.0 and cf < w_px:
-                r = int(rf)
-                cc = int(cf)
-                o0[i, j] = lay[r, cc, 0]
-                o1[i, j] = lay[r, cc, 1]
-                o2[i, j] = lay[r, cc, 2]
-            else:
-                o0[i, j] = 0
-                o1[i, j] = 0
-                o2[i, j] = 0
+        r0, r1 = _span(ri, drj, h_px, p)
+        c0, c1 = _span(ci, dcj, w_px, p)
+        j0 = max(r0, c0)
+        j1 = min(r1, c1)
+        if j0 > j1:
+            j0, j1 = p, p - 1
+        for j in range(j0):
+            o0[i, j] = 0
+            o1[i, j] = 0
+            o2[i, j] = 0
+        for j in range(j0, j1 + 1):
+            r = int(ri + j * drj)
+            cc = int(ci + j * dcj)
+            o0[i, j] = lay[r, cc, 0]
+            o1[i, j] = lay[r, cc, 1]
+            o2[i, j] = lay[r, cc, 2]
+        for j in range(j1 + 1, p):
+            o0[i, j] = 0
+            o1[i, j] = 0
+            o2[i, j] = 0
 
 
 @njit(cache=True)
@@ -397,23 +404,21 @@ def _crop_coverage(grid: NDArray[np.uint8],
     row0, col0, dri, dci, drj, dcj = frame
     h_px, w_px = grid.shape
     p = o3.shape[0]
-    if _inside(row0, col0, dri, dci, drj, dcj, p, h_px, w_px):
-        for i in range(p):
-            ri = row0 + i * dri
-            ci = col0 + i * dci
-            for j in range(p):
-                o3[i, j] = grid[int(ri + j * drj), int(ci + j * dcj)]
-        return
     for i in range(p):
         ri = row0 + i * dri
         ci = col0 + i * dci
-        for j in range(p):
-            rf = ri + j * drj
-            cf = ci + j * dcj
-            if rf >= 0.0 and rf < h_px and cf >= 0.0 and cf < w_px:
-                o3[i, j] = grid[int(rf), int(cf)]
-            else:
-                o3[i, j] = COVERED
+        r0, r1 = _span(ri, drj, h_px, p)
+        c0, c1 = _span(ci, dcj, w_px, p)
+        j0 = max(r0, c0)
+        j1 = min(r1, c1)
+        if j0 > j1:
+            j0, j1 = p, p - 1
+        for j in range(j0):
+            o3[i, j] = COVERED
+        for j in range(j0, j1 + 1):
+            o3[i, j] = grid[int(ri + j * drj), int(ci + j * dcj)]
+        for j in range(j1 + 1, p):
+            o3[i, j] = COVERED
 
 
 @njit(cache=True)

@@ -140,6 +140,7 @@ def _fake_objective(calls: list[Params]) -> H.TrainAndValidate:
     return run
 
 
+@pytest.mark.slow
 def test_search_rejects_out_of_order_samples_and_writes_the_front(tmp_path: Path) -> None:
     calls: list[Params] = []
     params = Params()
@@ -305,6 +306,12 @@ def test_tiny_study_end_to_end(tiny_root: Path, mlflow_db: str) -> None:
     assert len(candidates) == len(selection["candidates"])
     assert all(r.data.tags["mlflow.parentRunId"] == parent for r in candidates)
     assert "chosen_test_discovery" in client.get_run(parent).data.metrics
+    # --select-only on the finished study resumes the retrained candidates (no new training)
+    # and reaches the same choice.
+    again = H.run_hpo(params, tiny_root, hpo, search=False, baseline=_baseline())
+    assert again["selection"]["chosen"] == selection["chosen"]
+    assert [c["val"] for c in again["selection"]["candidates"]] == \
+        [c["val"] for c in selection["candidates"]]
 
 
 # --- Distributed workers on PostgreSQL ------------------------------------------------------

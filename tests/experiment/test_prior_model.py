@@ -1,0 +1,99 @@
+"""The damage prior on synthetic tiles where damage depends on one feature."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from floodrl.config import PriorMap
+from floodrl.experiment.prior_model import (
+    PriorModel,
+    evaluate_prior,
+    feature_names,
+    fit_prior_model,
+    static_layers,
+    tile_features,
+)
+from floodrl.tile import INFRA_BUILDING, INFRA_WATER, Tile
+
+SIZE = 160  # px (320 m)
+CONFIG = PriorMap(samples_per_stratum=400, max_iter=40)
+
+
+def _tile(seed: int, near_m: float = 60.0) -> Tile:
+    """Buildings scattered over the tile, a river band at a random row; exactly the buildings
+    closer than ``near_m`` to the water are damaged (damage depends on that distance only)."""
+    rng = np.random.default_rng(seed)
+    infra = np.zeros((SIZE, SIZE), np.uint8)
+    river = int(rng.integers(20, SIZE - 20))
+    infra[river - 3:river + 3, :] = INFRA_WATER
+    for _ in range(90):
+        r, c = rng.integers(0, SIZE - 4, 2)
+        if abs(r - river) > 6:
+            infra[r:r + 4, c:c + 4] = INFRA_BUILDING
+    dist_m = ndimage.distance_transform_edt(infra != INFRA_WATER) * 2.0
+    damage = ((infra == INFRA_BUILDING) & (dist_m < near_m)).astype(np.uint8) * 2
+    dem = rng.integers(0, 255, (SIZE, SIZE)).astype(np.uint8)  # noise: carries no signal
+    zeros = np.zeros_like(infra)
+    return Tile(f"t{seed}", dem, infra, zeros, damage, np.ones_like(infra))
+
+
+def test_prior_learns_the_one_feature_and_is_calibrated() -> None:
+    model = fit_prior_model([_tile(s) for s in range(6)], CONFIG, min_grade=1, seed=0,
+                            val_tiles=[_tile(100), _tile(101)])
+    val = model.report["val"]
+    assert val["roc_auc"] > 0.97, val
+    assert val["roc_auc_buildings"] > 0.95, val  # among buildings only distance tells
+    assert val["ece"] < 0.02, val
+    assert val["mean_prob"] == pytest.approx(val["base_rate"], abs=0.01)
+    test = _tile(200)
+    prob = model.predict_map(test)
+    assert prob.shape == test.shape and prob.dtype == np.float32
+    damaged = test.damage > 0
+    intact = (test.infra == INFRA_BUILDING) & ~damaged
+    assert prob[damaged].mean() > 0.8 and prob[intact].mean() < 0.2
+    assert prob[test.infra == 0].mean() < 0.01
+
+
+def test_prior_never_reads_flood_or_damage(tmp_path: Path) -> None:
+    model = fit_prior_model([_tile(s) for s in range(4)], CONFIG, seed=1)
+    tile = _tile(7)
+    blanked = dataclasses.replace(tile, damage=np.zeros_like(tile.damage),
+                                  flood=np.ones_like(tile.flood))
+    np.testing.assert_array_equal(model.predict_map(tile), model.predict_map(blanked))
+    np.testing.assert_array_equal(model.predict_map(tile), model.predict_map(static_layers(tile)))
+    assert not hasattr(static_layers(tile), "damage")
+    # Save and load give the same map.
+    path = model.save(tmp_path / "prior.pkl")
+    np.testing.assert_array_equal(PriorModel.load(path).predict_map(tile), model.predict_map(tile))
+
+
+def test_features_and_logistic_variant() -> None:
+    tile = _tile(3)
+    feats = tile_features(tile, CONFIG)
+    assert feats.shape == (SIZE * SIZE, len(feature_names(CONFIG)))
+    no_water = dataclasses.replace(tile, infra=np.where(tile.infra == INFRA_WATER, 0,
+                                                        tile.infra).astype(np.uint8))
+    names = feature_names(CONFIG)
+    f2 = tile_features(no_water, CONFIG)
+    assert np.isnan(f2[:, names.index("dist_water_m")]).all()  # no water: unknown, not 0
+    logistic = fit_prior_model([_tile(s) for s in range(4)],
+                               dataclasses.replace(CONFIG, model="logistic", max_iter=200))
+    assert evaluate_prior(logistic, [_tile(50)])["roc_auc"] > 0.9
+
+
+def test_bad_input(tmp_path: Path) -> None:
+    undamaged = dataclasses.replace(_tile(0), damage=np.zeros((SIZE, SIZE), np.uint8))
+    with pytest.raises(ValueError, match="both damaged and undamaged"):
+        fit_prior_model([undamaged], CONFIG)
+    with pytest.raises(ValueError, match="no training tiles"):
+        fit_prior_model([], CONFIG)
+    with pytest.raises(ValueError, match="not found"):
+        PriorModel.load(tmp_path / "missing.pkl")
+    (tmp_path / "bad.pkl").write_bytes(b"not a pickle")
+    with pytest.raises(ValueError, match="corrupt"):
+        PriorModel.load(tmp_path / "bad.pkl")
