@@ -155,3 +155,42 @@ hpo:                             # multi-objective search (paper 4.1-4.2, 5.1): 
       time: {low: 0.001, high: 0.02, log: true}
       completion: {value: 50.0}
   order: [flood, damaged, destroyed]  # strictly increasing; violating samples rejected untrained
+baselines:                       # baselines that know what the agent knows (fitted on train tiles)
+  methods: [fixed_pattern, prior_lawnmower, greedy_planner]
+  seed: 0                        # prior sampling and the fixed-pattern search
+  prior:                         # per-pixel damage probability from the static layers
+    model: hgb                   # hgb (HistGradientBoosting) | logistic
+    samples_per_stratum: 3000    # pixels drawn per (tile, infra class, damaged?) stratum, weighted back
+    density_radii_m: [50.0, 150.0]  # building-density windows (half-side, m)
+    calibration: isotonic        # isotonic (out-of-fold, folds by tile) | none
+    max_iter: 150
+    cap_distance_m: 1000.0
+  fixed_pattern:                 # best open-loop plan on the training tiles (cross-entropy search)
+    iterations: 40
+    population: 96
+    elite_frac: 0.1
+    smoothing: 0.7
+    noise_samples: 8             # noisy test spawns every schedule must survive
+    library_size: 8              # best schedules kept; the first safe from the actual spawn is flown
+    border_margin_m: 5.0
+    separation_margin_m: 5.0
+    coverage_weight: 0.05        # coverage fraction added to the mean discovery
+    search_res_m: 8.0            # grid the search scores coverage on (physics exact regardless)
+    layout_offsets: 5            # Lawnmower layouts scored first (seed + fallback); 0 = skip
+  prior_lawnmower:               # Lawnmower lanes fitted per tile to the prior map
+    offsets: 7                   # lane offsets tried per orientation, spread over one footprint
+    border_margin_m: 5.0
+    separation_margin_m: 5.0
+    max_coverage_loss: 0.03      # at most this much less coverage than the plain Lawnmower
+  greedy:                        # receding-horizon search on the prior map
+    depth: 4                     # decisions searched ahead (chosen on the validation tiles)
+    beam: 8                      # sequences kept per drone for the joint search
+    plan_res_m: 8.0
+    coverage_weight: 0.01        # value of a newly covered 2 m pixel, in expected damaged pixels
+    lookahead_m: 200.0
+    lookahead_weight: 0.25
+    update_radius_m: 50.0        # revealed damage rescales the prior within this window
+    update_strength: 4.0         # pseudo-count damping that rescaling
+    escape_straight_m: 200.0
+    border_margin_m: 5.0
+    separation_margin_m: 10.0

@@ -781,12 +781,12 @@ class Greedy:
         separation_margin_m: ...and this far beyond ``fleet.min_separation_m`` between drones.
     """
 
-    depth: int = 3
+    depth: int = 4
     beam: int = 8
     plan_res_m: float = 8.0
     coverage_weight: float = 0.01
     lookahead_m: float = 200.0
-    lookahead_weight: float = 0.5
+    lookahead_weight: float = 0.25
     update_radius_m: float = 50.0
     update_strength: float = 4.0
     escape_straight_m: float = 200.0

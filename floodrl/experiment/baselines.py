@@ -248,9 +248,11 @@ def baseline_methods(artifacts: BaselineArtifacts, params: Params,
 
         def make_greedy(bank: Sequence[Any]) -> Predictor:
             w, h, res = map_size(bank)
-            return GreedyPlanner(params.fleet, params.sensor, params.observation, (w, h),
-                                 cfg.greedy, PriorMaps(prior, bank), res,
-                                 params.reward.target_min_grade)  # type: ignore[return-value]
+            planner = GreedyPlanner(params.fleet, params.sensor, params.observation, (w, h),
+                                    cfg.greedy, PriorMaps(prior, bank), res,
+                                    params.reward.target_min_grade)
+            planner.warmup()
+            return planner  # type: ignore[return-value]
 
         out[GREEDY] = make_greedy
     return out

@@ -525,7 +525,32 @@ def run_search(params: Params, root: Path, hpo: Hpo,
     if stopper.failures_in_row >= MAX_CONSECUTIVE_FAILURES:
         raise HpoError(f"study {hpo.study!r}: {stopper.failures_in_row} trials in a row failed "
                        f"on this worker (last: {objective.last_error or 'see the log'})")
+    if hpo.storage is not None:
+        _reap_stale_trials(study, objective, hpo)
     return study
+
+
+def _reap_stale_trials(study: optuna.Study, objective: TrialObjective, hpo: Hpo) -> None:
+    """Before leaving, fail the trials of dead workers and run their retries.
+
+    Optuna only looks for stale heartbeats when a trial starts, so the last worker could
+    otherwise finish while a killed worker's trial is still RUNNING, and it would stay so
+    until another worker joined. Waits at most one grace period for other RUNNING trials.
+    """
+    deadline = time.monotonic() + hpo.grace_period_s + 2 * hpo.heartbeat_interval_s
+    while True:
+        optuna.storages.fail_stale_trials(study)
+        waiting = study.get_trials(deepcopy=False, states=(TrialState.WAITING,))
+        if waiting:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+                study.optimize(objective, n_trials=len(waiting), catch=TRIAL_ERRORS,
+                               gc_after_trial=True)
+            continue
+        running = study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))
+        if not running or time.monotonic() > deadline:
+            return
+        time.sleep(max(0.5, float(hpo.heartbeat_interval_s)))
 
 
 # --- Reports --------------------------------------------------------------------------------

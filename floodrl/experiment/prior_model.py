@@ -157,8 +157,10 @@ def _make_classifier(config: PriorMap, seed: int) -> Any:
     if config.model == "hgb":
         from sklearn.ensemble import HistGradientBoostingClassifier
 
+        # 63 bins: weighted binning costs per bin and the features need no finer split.
         return HistGradientBoostingClassifier(max_iter=config.max_iter, learning_rate=0.1,
-                                              max_leaf_nodes=31, min_samples_leaf=40,
+                                              max_bins=63, max_leaf_nodes=31,
+                                              min_samples_leaf=40,
                                               l2_regularization=1.0, random_state=seed)
     from sklearn.impute import SimpleImputer
     from sklearn.linear_model import LogisticRegression

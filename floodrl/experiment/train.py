@@ -129,8 +129,12 @@ def fingerprint(params: Params, train_tiles: Sequence[Tile], val_tiles: Sequence
 
 def _score(row: Mapping[str, float]) -> float:
     """Validation ranking: discovery, or coverage where no validation tile has targets."""
-    discovery = row.get("discovery", math.nan)
-    return float(discovery) if math.isfinite(discovery) else float(row.get("coverage", 0.0))
+    discovery = row.get("discovery")
+    if discovery is not None and math.isfinite(discovery):
+        return float(discovery)
+    # A state file read back from JSON holds NaN as null.
+    coverage = row.get("coverage")
+    return float(coverage) if coverage is not None else 0.0
 
 
 def is_better(row: Mapping[str, float], best: Mapping[str, float] | None,

@@ -376,6 +376,14 @@ def plan_step(poses: NDArray[np.float64], value: NDArray[np.float64], res: float
                 continue
             cand[d, ncand[d]] = q
             ncand[d] += 1
+        if ncand[d] == 0:
+            # No way out for this drone: keep what is safe within the horizon (status 2 at best).
+            for q in order:
+                if ncand[d] >= beam:
+                    break
+                if feas[d, q]:
+                    cand[d, ncand[d]] = q
+                    ncand[d] += 1
         t_q = tail_idx[d]
         if t_q >= 0:
             present = False
@@ -636,6 +644,21 @@ class GreedyPlanner:
         self._zero = np.zeros((self.h_px, self.w_px), np.uint8)
         self.decision_s: list[float] = []
         self.status_counts = np.zeros(4, np.int64)
+
+    def warmup(self) -> None:
+        """Compile (or load from Numba's cache) every kernel with one decision on a blank
+        state, so that no recorded decision time includes compilation."""
+        n = self.n
+        xs = 0.5 * self.map_w + (np.arange(n) - 0.5 * (n - 1)) * min(
+            100.0, 0.8 * self.map_w / max(n, 1))
+        poses = np.stack([xs, np.full(n, 0.5 * self.map_h), np.full(n, 0.5 * math.pi)], axis=1)
+        st = _EnvState(np.zeros((self.h_px, self.w_px), np.float32), self.hc, self.wc,
+                       self.config.depth, n)
+        image = np.zeros((4 * n, 8, 8), np.uint8)
+        counts = self.status_counts.copy()
+        for _ in range(2):
+            self.decide(st, poses, image)
+        self.status_counts = counts
 
     def set_prior(self, env_index: int, prior: NDArray[np.floating]) -> None:
         """Use ``prior`` ``(H, W)`` for env ``env_index``'s next episode (instead of the hook)."""

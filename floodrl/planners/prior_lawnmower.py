@@ -1,9 +1,9 @@
 """The Lawnmower fitted to the prior map, per tile: what priors are worth to a planner without
 learning (the baselines issue).
 
-The controller is :class:`~floodrl.planners.lawnmower.LawnmowerPlanner` itself — the same strips,
-lanes one footprint apart, U-turns at the minimum radius and lane tracking — with three of its
-choices opened up:
+The controller is :class:`~floodrl.planners.lawnmower.LawnmowerPlanner` itself — its own plan
+(strips, lanes one footprint apart, first lanes, U-turns at the minimum radius) and its lane
+tracking — with three of its choices opened up on top of that plan:
 
 * *lane orientation*: along the entry heading (the Lawnmower's) or across it, turning left or
   right (``turn`` = 0, 1, 3 quarter turns counter-clockwise of the sweep axis);
@@ -61,29 +61,27 @@ class TunedLawnmower(LawnmowerPlanner):
 
     def _make_plan(self, x: NDArray[np.float64], y: NDArray[np.float64],
                    th: NDArray[np.float64]) -> _EnvPlan:
-        # As LawnmowerPlanner._make_plan, with the axis, lane offset and strips opened up.
-        mean = math.atan2(float(np.sin(th).sum()), float(np.cos(th).sum()))
-        axis = (int(round(mean / (0.5 * math.pi))) + self.turn) % 4
-        _, _, _, _, _, len_l = self._frame(axis)
-        lateral = np.array([self._to_frame(axis, float(x[d]), float(y[d]))[1]
+        # The Lawnmower's own plan, made for headings turned by ``turn`` quarter turns (so its
+        # sweep axis turns with them), then lanes shifted and strips handed to other drones.
+        plan = super()._make_plan(x, y, th + self.turn * 0.5 * math.pi)
+        if self.offset_m == 0.0 and self.strips == list(range(self.n)):
+            return plan
+        _, _, _, _, _, len_l = self._frame(plan.axis)
+        lateral = np.array([self._to_frame(plan.axis, float(x[d]), float(y[d]))[1]
                             for d in range(self.n)])
-        order = np.argsort(lateral, kind="stable")
-        width = len_l / self.n
-        plan = _EnvPlan(axis=axis, drones=[_DronePlan(lanes=[0.0]) for _ in range(self.n)])
-        margin = min(0.5 * self.footprint, 0.25 * len_l)
+        order = [int(d) for d in np.argsort(lateral, kind="stable")]
+        base = [plan.drones[d] for d in order]
+        lo, hi = _LANE_MARGIN_M, len_l - _LANE_MARGIN_M
         for rank, d in enumerate(order):
-            lo = self.strips[rank] * width
-            n_lanes = max(1, math.ceil(width / self.footprint - 1e-9))
-            lanes = [min(max(lo + 0.5 * self.footprint + j * self.footprint + self.offset_m,
-                             margin), len_l - margin) for j in range(n_lanes)]
-            start = int(np.argmin([abs(lane - lateral[d]) for lane in lanes]))
-            above, below = n_lanes - 1 - start, start
-            plan.drones[d] = _DronePlan(lanes=lanes, lane=start, step=1 if above >= below else -1,
-                                        target=lanes[start])
-        for d in range(self.n):
-            s_heading = th[d] - axis * 0.5 * math.pi
-            plan.drones[d].direction = 1.0 if math.cos(s_heading) >= 0 else -1.0
+            src = base[self.strips[rank]]
+            lanes = [min(max(lane + self.offset_m, lo), hi) for lane in src.lanes]
+            plan.drones[d] = _DronePlan(lanes=lanes, lane=src.lane, step=src.step,
+                                        target=lanes[src.lane], direction=base[rank].direction)
         return plan
+
+
+# Shifted lanes are kept this far inside the map's lateral extent, metres.
+_LANE_MARGIN_M = 10.0
 
 
 @dataclass(frozen=True)

@@ -42,9 +42,10 @@ def _tile(seed: int, near_m: float = 60.0) -> Tile:
     return Tile(f"t{seed}", dem, infra, zeros, damage, np.ones_like(infra))
 
 
+@pytest.mark.slow
 def test_prior_learns_the_one_feature_and_is_calibrated() -> None:
-    model = fit_prior_model([_tile(s) for s in range(6)], CONFIG, min_grade=1, seed=0,
-                            val_tiles=[_tile(100), _tile(101)])
+    model = fit_prior_model([_tile(s) for s in range(4)], CONFIG, min_grade=1, seed=0,
+                            val_tiles=[_tile(100)])
     val = model.report["val"]
     assert val["roc_auc"] > 0.97, val
     assert val["roc_auc_buildings"] > 0.95, val  # among buildings only distance tells

@@ -1,0 +1,86 @@
+"""Baselines end to end: fit on training tiles, fly beside other methods, adaptation columns."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from floodrl.config import (
+    Baselines,
+    FixedPattern,
+    Fleet,
+    Params,
+    PriorLawnmower,
+    PriorMap,
+    Sensor,
+)
+from floodrl.experiment.baselines import (
+    BASELINE_COLUMNS,
+    PriorMaps,
+    baseline_methods,
+    evaluate_baselines,
+    fit_baselines,
+)
+from floodrl.planners import LawnmowerPlanner
+from floodrl.sim import FleetCoverageEnv, make_tile
+
+PARAMS = dataclasses.replace(
+    Params(),
+    baselines=Baselines(
+        prior=PriorMap(samples_per_stratum=300, max_iter=30),
+        fixed_pattern=FixedPattern(iterations=3, population=12, noise_samples=2,
+                                   library_size=3, layout_offsets=1),
+        prior_lawnmower=PriorLawnmower(offsets=1)))
+
+
+@pytest.mark.slow
+def test_evaluate_baselines_beside_the_lawnmower(tmp_path: Path) -> None:
+    train = [make_tile("village", seed=s) for s in range(3)]
+    val = [make_tile("village", seed=10)]
+    test = [make_tile("village", seed=s) for s in (20, 21)]
+    lawn = LawnmowerPlanner(Fleet(), Sensor(), 1000.0)
+    result = evaluate_baselines(train, val, test, PARAMS, seeds=[0, 1],
+                                extra_methods={"lawnmower": lawn})
+    rows = result.rows
+    assert set(BASELINE_COLUMNS) <= set(rows.columns)
+    assert set(rows["method"]) == {"lawnmower", "fixed_pattern", "prior_lawnmower",
+                                   "greedy_planner"}
+    assert len(rows) == 4 * 2 * 2
+    assert not rows["crashed"].any()
+    assert rows["cross_tile_discovery"].notna().all()
+    np.testing.assert_allclose(rows["adaptation"], rows["discovery"]
+                               - rows["cross_tile_discovery"])
+    # Open-loop methods: over the tiles of a seed the adaptation cancels exactly.
+    for method in ("lawnmower", "fixed_pattern"):
+        per_seed = rows[rows["method"] == method].groupby("seed")["adaptation"].mean()
+        np.testing.assert_allclose(per_seed, 0.0, atol=1e-12)
+    assert len(result.table.trajectories) == len(rows)
+    report = result.artifacts.report
+    assert 0.0 <= report["prior"]["val"]["roc_auc"] <= 1.0
+    assert report["evaluation"]["greedy_decision_ms_median"] < 50.0
+    written = result.artifacts.save(tmp_path / "baselines")
+    assert json.loads(Path(written["report"]).read_text())["methods"]
+    assert Path(written["prior"]).is_file() and Path(written["fixed_pattern"]).is_file()
+
+
+def test_prior_hook_reads_static_layers_only() -> None:
+    train = [make_tile("village", seed=s) for s in range(3)]
+    artifacts = fit_baselines(train, [], PARAMS, methods=["greedy_planner"])
+    assert artifacts.prior is not None and artifacts.fixed_plan is None
+    tile = make_tile("village", seed=5)
+    hidden = dataclasses.replace(tile, damage=np.zeros_like(tile.damage),
+                                 flood=np.zeros_like(tile.flood))
+    maps = []
+    for t in (tile, hidden):
+        env = FleetCoverageEnv([t], spawn_mode="gaussian_formation")
+        env.reset(seed=0)
+        maps.append(PriorMaps(artifacts.prior, [env])(0))
+    np.testing.assert_array_equal(maps[0], maps[1])
+    with pytest.raises(ValueError, match="fixed_pattern has no fitted plan"):
+        baseline_methods(artifacts, PARAMS, methods=["fixed_pattern"])
+    with pytest.raises(ValueError, match="no training tiles"):
+        fit_baselines([], [], PARAMS)

@@ -1,0 +1,150 @@
+"""Greedy receding-horizon planner: safety within its horizon, physics mirror, test spawns."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from floodrl.config import Fleet, Greedy, Observation, Sensor
+from floodrl.planners import LawnmowerPlanner
+from floodrl.planners.greedy import GreedyPlanner, plan_step
+from floodrl.sim import FleetCoverageEnv, make_tile
+
+FLEET, SENSOR = Fleet(), Sensor()
+MAP = 1000.0
+
+
+def _episode(env: FleetCoverageEnv, planner: object, seed: int, tile_index: int = 0) -> dict:
+    obs, _ = env.reset(seed=seed, options={"tile_index": tile_index})
+    start = True
+    while True:
+        action, state = planner.predict(obs, episode_start=np.array([start]))  # type: ignore[attr-defined]
+        assert state is None and action.shape == (3,) and action.dtype == np.int64
+        start = False
+        obs, _, term, trunc, info = env.step(action)
+        if term or trunc:
+            return info["metrics"]
+
+
+def _plan(poses: np.ndarray, value: np.ndarray, cfg: Greedy, steps_left: int = 200) -> tuple:
+    return plan_step(poses, value, 8.0, MAP, MAP, FLEET.speed_mps,
+                     math.radians(FLEET.yaw_rate_dps), FLEET.dt_s, FLEET.action_repeat,
+                     steps_left, cfg.depth, cfg.beam, 0.5 * SENSOR.footprint_m,
+                     FLEET.min_separation_m, cfg.separation_margin_m, cfg.border_margin_m,
+                     cfg.lookahead_m, cfg.lookahead_weight, 10, np.ones((3, cfg.depth), np.int64),
+                     np.zeros((3, 2), np.int64), False, np.zeros(value.shape, np.int64), 1)
+
+
+def test_never_chooses_a_plan_that_crashes_within_its_horizon() -> None:
+    """Random fleets in tight spots, with all the value where a crash lies: the plan whose
+    first action the planner flies keeps every drone in the map and apart at every physics step
+    of the horizon (checked in the env itself)."""
+    rng = np.random.default_rng(0)
+    cfg = Greedy(depth=3, beam=6)
+    tile = make_tile("empty", seed=0)
+    env = FleetCoverageEnv([tile], spawn_mode="gaussian_formation")
+    # Value only in a thin band along the borders: the greedy choice is to fly out.
+    value = np.zeros((125, 125))
+    value[:3, :] = value[-3:, :] = value[:, :3] = value[:, -3:] = 1000.0
+    checked = 0
+    for _ in range(60):
+        # Drones 100-250 m from a border, heading roughly outwards, close to each other.
+        centre = rng.uniform(150.0, 850.0, 2)
+        edge = int(rng.integers(4))
+        axis, toward = edge % 2, (1.0 if edge < 2 else -1.0)
+        depth = rng.uniform(100.0, 250.0)
+        centre[axis] = MAP - depth if toward > 0 else depth
+        heading = math.atan2(toward * (axis == 1), toward * (axis == 0)) + rng.normal(0, 0.4)
+        poses = np.zeros((3, 3))
+        for d in range(3):
+            while True:
+                p = centre + rng.normal(0.0, 60.0, 2)
+                others = poses[:d, :2]
+                if (np.all(p > 5) and np.all(p < MAP - 5)
+                        and (d == 0 or np.hypot(*(others - p).T).min() > 90.0)):
+                    break
+            poses[d] = (p[0], p[1], heading + rng.normal(0, 0.3))
+        actions, tail, _, status, _ = _plan(poses, value, cfg)
+        if status == 3:
+            continue  # nothing in-horizon safe exists from this state
+        plan = np.concatenate([actions[:, None], tail[:, : cfg.depth - 1]], axis=1)
+        env.reset(seed=0, options={"poses": poses})
+        for t in range(cfg.depth):
+            _, _, term, trunc, info = env.step(plan[:, t])
+            assert not term, (poses, plan, info["metrics"]["crash_cause"])
+        checked += 1
+    assert checked >= 50
+
+
+def test_escape_guarantee_keeps_a_full_episode_safe_against_greedy_bait() -> None:
+    """With value only at the border a myopic planner would fly out; the escape check (a way
+    out after the horizon) keeps every decision safe, so the episode never crashes."""
+    tile = make_tile("empty", seed=1)
+    bait = np.zeros(tile.shape, np.float32)
+    bait[:10, :] = bait[-10:, :] = bait[:, :10] = bait[:, -10:] = 1.0
+    env = FleetCoverageEnv([tile], spawn_mode="gaussian_formation")
+    planner = GreedyPlanner(FLEET, SENSOR, Observation(), MAP, Greedy(), prior_for=lambda e: bait)
+    for seed in range(3):
+        metrics = _episode(env, planner, seed)
+        assert not metrics["crashed"], metrics["crash_cause"]
+    assert planner.status_counts[2:].sum() == 0  # every decision had a proven way out
+
+
+def test_planner_record_mirrors_the_env_and_reads_revealed_damage() -> None:
+    tile = make_tile("village", seed=3)
+    env = FleetCoverageEnv([tile], spawn_mode="gaussian_formation")
+    planner = GreedyPlanner(FLEET, SENSOR, Observation(), MAP, Greedy(), uniform_prior=0.01)
+    obs, _ = env.reset(seed=2)
+    start, done = True, False
+    while not done:
+        action, _ = planner.predict(obs, episode_start=np.array([start]))
+        start = False
+        st = planner._envs[0]
+        assert st is not None
+        # Its own stamping of the executed decisions is exactly the env's coverage grid.
+        np.testing.assert_array_equal(st.cov > 0, env.coverage_grid)
+        obs, _, term, trunc, info = env.step(action)
+        done = term or trunc
+    assert not info["metrics"]["crashed"]
+    # Damage it counted came from the damage channel, only where the camera looked.
+    seen = st.seen > 0
+    assert seen.sum() > 0.5 * env.coverage_grid.sum()
+    # (the crop samples by nearest cell, the footprint by cell centre: a few edge cells differ)
+    assert (seen & ~env.coverage_grid).sum() < 0.01 * seen.sum()
+    expected = ((tile.damage >= 1) & seen).sum()
+    assert st.dmg.sum() == pytest.approx(expected, rel=0.02)
+
+
+def test_test_spawns_no_crash_and_coverage_near_the_lawnmower() -> None:
+    tiles = [make_tile("village", seed=s) for s in range(3)]
+    env = FleetCoverageEnv(tiles, spawn_mode="gaussian_formation")
+    lawn = LawnmowerPlanner(FLEET, SENSOR, MAP)
+    greedy = GreedyPlanner(FLEET, SENSOR, Observation(), MAP, Greedy(), uniform_prior=0.01)
+    seeds = range(6)
+    lm = [_episode(env, lawn, s, s % 3) for s in seeds]
+    gr = [_episode(env, greedy, s, s % 3) for s in seeds]
+    assert not any(m["crashed"] for m in gr)
+    cov_lm = np.mean([m["coverage"] for m in lm])
+    cov_gr = np.mean([m["coverage"] for m in gr])
+    assert cov_gr >= cov_lm - 0.05, (cov_gr, cov_lm)
+    # Decisions are far inside the 50 ms budget (the benchmark prints the figure).
+    times = np.array(greedy.decision_s[57:])  # the first episode includes compilation
+    assert np.median(times) < 0.05
+
+
+def test_batch_and_bad_input() -> None:
+    planner = GreedyPlanner(FLEET, SENSOR, Observation(), MAP)
+    with pytest.raises(ValueError, match="observation"):
+        planner.predict({"vector": np.zeros(5, np.float32)})
+    with pytest.raises(ValueError, match="prior"):
+        planner.set_prior(0, np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="map_size_m"):
+        GreedyPlanner(FLEET, SENSOR, Observation(), -1.0)
+    tiles = [make_tile("empty", seed=0)]
+    envs = [FleetCoverageEnv(tiles, spawn_mode="gaussian_formation") for _ in range(2)]
+    obs = [e.reset(seed=s)[0] for s, e in enumerate(envs)]
+    batch = {k: np.stack([o[k] for o in obs]) for k in obs[0]}
+    actions, state = planner.predict(batch, episode_start=np.ones(2, bool))
+    assert actions.shape == (2, 3) and state is None
