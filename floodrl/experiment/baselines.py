@@ -93,11 +93,15 @@ class BaselineArtifacts:
         if self.fixed_plan is not None:
             plan = self.fixed_plan
             tmp = folder / ".fixed_pattern.tmp.npz"
+            layout = plan.layout or (-1, 0.0, ())
             np.savez_compressed(tmp, schedules=plan.schedules, scores=plan.scores,
                                 train_discovery=plan.train_discovery,
                                 train_coverage=plan.train_coverage,
                                 size_m=np.float64(plan.size_m),
-                                history=np.asarray(plan.history, np.float64))
+                                history=np.asarray(plan.history, np.float64),
+                                layout_turn=np.int64(layout[0]),
+                                layout_offset_m=np.float64(layout[1]),
+                                layout_strips=np.asarray(layout[2], np.int64))
             tmp.replace(folder / "fixed_pattern.npz")
             out["fixed_pattern"] = str(folder / "fixed_pattern.npz")
         tmp_json = folder / ".baselines.tmp.json"
@@ -105,6 +109,38 @@ class BaselineArtifacts:
         tmp_json.replace(folder / "baselines.json")
         out["report"] = str(folder / "baselines.json")
         return out
+
+
+    @staticmethod
+    def load(folder: Path) -> BaselineArtifacts:
+        """Read what :meth:`save` wrote (missing parts stay None).
+
+        Raises:
+            ValueError: If the folder is missing or a file is corrupt.
+        """
+        folder = Path(folder)
+        if not folder.is_dir():
+            raise ValueError(f"{folder}: baselines folder not found (run fit_baselines)")
+        prior = PriorModel.load(folder / "prior.pkl") if (folder / "prior.pkl").exists() else None
+        plan = None
+        path = folder / "fixed_pattern.npz"
+        if path.exists():
+            try:
+                with np.load(path) as z:
+                    turn = int(z["layout_turn"])
+                    plan = FixedPatternPlan(
+                        schedules=z["schedules"].astype(np.int8), scores=z["scores"],
+                        train_discovery=z["train_discovery"], train_coverage=z["train_coverage"],
+                        size_m=float(z["size_m"]), history=z["history"].tolist(),
+                        layout=None if turn < 0 else (turn, float(z["layout_offset_m"]),
+                                                      tuple(int(s) for s in
+                                                            z["layout_strips"])))
+            except (OSError, KeyError, ValueError) as error:
+                raise ValueError(f"{path}: corrupt fixed-pattern file ({error})") from None
+        report: dict[str, Any] = {}
+        if (folder / "baselines.json").exists():
+            report = json.loads((folder / "baselines.json").read_text())
+        return BaselineArtifacts(prior=prior, fixed_plan=plan, report=report)
 
 
 def _json_default(value: Any) -> Any:
@@ -336,5 +372,8 @@ def evaluate_baselines(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile],
         "greedy_decision_ms_median": float(np.median(decision)) if decision.size else None,
         "greedy_decision_ms_p99": float(np.percentile(decision, 99)) if decision.size else None,
         "greedy_decision_ms_max": float(decision.max()) if decision.size else None,
+        # Decisions with a proven way out / only without margins / in-horizon safe only / none.
+        "greedy_status_counts": [int(c) for c in getattr(built.get(GREEDY), "status_counts",
+                                                         [])],
     }
     return BaselineResult(rows=rows, table=table, artifacts=artifacts, decision_ms=decision)

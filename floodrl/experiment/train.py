@@ -162,6 +162,8 @@ def validate(controller: Predictor | Callable[[Sequence[Any]], Predictor],
     for metric in ("coverage", "discovery", "flood_discovery", "survival_steps", "crash_rate",
                    "separation_min_m", "episode_return"):
         out[metric], _ = mean_ci(rows[metric].to_numpy(dtype=float))
+    for cause in ("border", "separation"):
+        out[f"crash_{cause}"] = float((rows["crash_cause"] == cause).mean())
     return out
 
 

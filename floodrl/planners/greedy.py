@@ -11,11 +11,13 @@ Value map (planning grid of ``plan_res_m`` cells). For a cell ``c``::
 
     V[c] = min(ratio[c] · Σ_unseen p, n_unseen) + coverage_weight · n_unseen
 
-over the 2 m pixels of ``c`` not yet covered (the planner stamps its own footprints with the
-simulator's kernel, so it knows the covered cells exactly), with ``p`` the prior probability and
-``ratio = (D + a) / (E + a)`` the local surprise: ``D`` damaged pixels revealed and ``E`` their
-prior expectation, both summed over a window of half-side ``update_radius_m`` around ``c``,
-``a = update_strength``. Revealed damage near a cell raises its value, revealed absence lowers it.
+over the 2 m pixels of ``c`` not yet covered, with ``p`` the prior probability and ``ratio =
+(D + a) / (E + a)`` the local surprise: ``D`` damaged pixels revealed and ``E`` their prior
+expectation, both summed over a window of half-side ``update_radius_m`` around ``c``, ``a =
+update_strength``. Revealed damage near a cell raises its value, revealed absence lowers it. The
+planner stamps the footprints of the decisions it executed with the simulator's kernel, from the
+observed poses, so it knows the covered cells (up to the odd boundary cell that the float32 pose
+vector rounds differently).
 The damage channel is read back into the map frame through the crop's own affine frame
 (:func:`floodrl.sim.kernels._crop_frame`), so only what the camera showed is used.
 

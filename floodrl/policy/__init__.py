@@ -21,7 +21,8 @@ def policy_kwargs(arch: str) -> dict[str, Any]:
 
     The extractor is shared by the policy and value heads, and the heads are single linear
     layers on its features (``net_arch=dict(pi=[], vf=[])``): the fusion MLP is the paper's
-    last hidden layer.
+    last hidden layer. ``normalize_images=False``: the extractor scales the uint8 image itself,
+    after downsampling it.
 
     Args:
         arch: ``"paper"`` or ``"fast"``.
@@ -37,4 +38,5 @@ def policy_kwargs(arch: str) -> dict[str, Any]:
         "features_extractor_kwargs": {"arch": arch},
         "net_arch": {"pi": [], "vf": []},
         "share_features_extractor": True,
+        "normalize_images": False,
     }

@@ -4,7 +4,9 @@ The observation holds, for a fleet of ``N`` drones,
 
 * ``image`` — uint8 ``(4·N, H, W)`` egocentric crops, drone-major: channels ``4·i … 4·i+3`` are
   drone ``i``'s terrain, infrastructure, flood/damage and coverage views (``H = W =
-  observation.crop_px``, 96 by default). SB3 divides it by 255 before the extractor sees it.
+  observation.crop_px``, 96 by default). The extractor scales it to [0, 1] itself, *after*
+  downsampling (so SB3's policy runs with ``normalize_images=False``): dividing the full-size
+  image first cost a third of a CPU training step.
 * ``vector`` — float32 ``(4·N,)``, drone-major: drone ``i``'s ``x``, ``y`` (normalised by the map
   size), ``sin θ`` and ``cos θ``.
 
@@ -104,6 +106,9 @@ class LateFusionExtractor(BaseFeaturesExtractor):
         observation_space: ``Dict`` with ``image`` ``(4·N, H, W)`` uint8 and ``vector``
             ``(4·N,)`` float32.
         arch: ``"paper"`` or ``"fast"`` (a key of :data:`SPECS`), or a :class:`LateFusionSpec`.
+        image_scale: Factor applied to the image after downsampling: ``1/255`` for raw uint8
+            values (SB3 with ``normalize_images=False``, as :func:`floodrl.policy.policy_kwargs`
+            sets), ``1.0`` if the caller already scaled it to [0, 1].
 
     Attributes:
         n_drones: ``N``, from the image's channel count.
@@ -114,7 +119,8 @@ class LateFusionExtractor(BaseFeaturesExtractor):
         ValueError: If the space is not such a ``Dict`` or ``arch`` is unknown.
     """
 
-    def __init__(self, observation_space: gym.spaces.Dict, arch: str | LateFusionSpec = "fast"):
+    def __init__(self, observation_space: gym.spaces.Dict, arch: str | LateFusionSpec = "fast",
+                 image_scale: float = 1.0 / 255.0):
         spec = _resolve_spec(arch)
         image_space, vector_space = _check_space(observation_space)
         channels, height, width = (int(s) for s in image_space.shape)
@@ -122,6 +128,7 @@ class LateFusionExtractor(BaseFeaturesExtractor):
         self.spec = spec
         self.n_drones = channels // CHANNELS_PER_DRONE
         self.crop_px = (height, width)
+        self.image_scale = float(image_scale)
 
         convs: list[nn.Module] = [
             nn.Conv2d(CHANNELS_PER_DRONE, spec.stem_channels, kernel_size=5, stride=2, padding=2),
@@ -147,8 +154,8 @@ class LateFusionExtractor(BaseFeaturesExtractor):
         """Per-drone embeddings before fusion.
 
         Args:
-            observations: ``image`` ``(B, 4·N, H, W)`` float in [0, 1] and ``vector``
-                ``(B, 4·N)``.
+            observations: ``image`` ``(B, 4·N, H, W)`` (raw 0–255 values, see ``image_scale``)
+                and ``vector`` ``(B, 4·N)``.
 
         Returns:
             ``(B, N, per_drone_dim)`` float tensor.
@@ -156,11 +163,17 @@ class LateFusionExtractor(BaseFeaturesExtractor):
         image = observations["image"]
         batch = image.shape[0]
         crops = image.reshape(batch * self.n_drones, CHANNELS_PER_DRONE, *image.shape[-2:])
-        if crops.shape[-1] != self.spec.input_px or crops.shape[-2] != self.spec.input_px:
-            # Area averaging keeps a small target visible as a fraction instead of dropping it.
-            crops = F.interpolate(crops, size=(self.spec.input_px, self.spec.input_px),
-                                  mode="area")
-        visual = self.cnn_head(self.cnn(crops))
+        crops = crops.float()
+        size = self.spec.input_px
+        if crops.shape[-2:] != (size, size):
+            # Area averaging keeps a small target visible as a fraction instead of dropping it;
+            # a whole factor takes the (much faster) fixed-kernel pooling.
+            h, w = crops.shape[-2:]
+            if h == w and h % size == 0:
+                crops = F.avg_pool2d(crops, kernel_size=h // size)
+            else:
+                crops = F.interpolate(crops, size=(size, size), mode="area")
+        visual = self.cnn_head(self.cnn(crops * self.image_scale))
         kin = self.kinematics(
             observations["vector"].reshape(batch * self.n_drones, VECTOR_PER_DRONE))
         return th.cat([visual, kin], dim=1).reshape(batch, self.n_drones, self.per_drone_dim)

@@ -20,6 +20,7 @@ from floodrl.config import (
 )
 from floodrl.experiment.baselines import (
     BASELINE_COLUMNS,
+    BaselineArtifacts,
     PriorMaps,
     baseline_methods,
     evaluate_baselines,
@@ -65,6 +66,17 @@ def test_evaluate_baselines_beside_the_lawnmower(tmp_path: Path) -> None:
     written = result.artifacts.save(tmp_path / "baselines")
     assert json.loads(Path(written["report"]).read_text())["methods"]
     assert Path(written["prior"]).is_file() and Path(written["fixed_pattern"]).is_file()
+    loaded = BaselineArtifacts.load(tmp_path / "baselines")
+    assert loaded.fixed_plan is not None and result.artifacts.fixed_plan is not None
+    np.testing.assert_array_equal(loaded.fixed_plan.schedules,
+                                  result.artifacts.fixed_plan.schedules)
+    assert loaded.fixed_plan.layout == result.artifacts.fixed_plan.layout
+    # Flown from the loaded artifacts the baselines repeat their episodes exactly.
+    again = evaluate_baselines(train, val, test, PARAMS, seeds=[0, 1], artifacts=loaded)
+    np.testing.assert_array_equal(again.rows["discovery"],
+                                  rows[rows["method"] != "lawnmower"]["discovery"])
+    with pytest.raises(ValueError, match="not found"):
+        BaselineArtifacts.load(tmp_path / "nowhere")
 
 
 def test_prior_hook_reads_static_layers_only() -> None:

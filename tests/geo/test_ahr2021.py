@@ -11,13 +11,10 @@ import dataclasses
 import hashlib
 import io
 import json
-import socket
-import threading
 import time
 import warnings
 import zipfile
-from collections.abc import Iterator
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from http.server import BaseHTTPRequestHandler
 from pathlib import Path
 from typing import Any
 from urllib.parse import parse_qs
@@ -31,18 +28,22 @@ from floodrl.config import Ahr2021Data, EmsProduct
 from floodrl.geo.ahr2021 import fetch_ahr2021, fetch_osm_features, glo30_tile_names
 from floodrl.geo.download import DownloadError
 
-SHARED = Path(__file__).resolve().parents[2] / ".." / "shared" / "data"
-EMS_DIR = SHARED / "emsr517_aoi15_grading_v1"
-HGT = SHARED / "srtm3" / "N50E007.hgt"
-PRODUCT = "EMSR517_AOI15_GRA_PRODUCT_r1_RTP01_v1"
-ZIP_PATH = f"/static/activations/EMSR517/{PRODUCT}_vector.zip"
-OBSERVED_EVENT = "EMSR517_AOI15_GRA_PRODUCT_observedEventA_r1_v1.json"
-OBSERVED_EVENT_SHA = "075015107cc469578ee0c91a70703d3656d304b768e459ccb68dbfd79b858f1f"
-DATE = "2021-07-01T00:00:00Z"
+from .loopback import (
+    EMS_DIR,
+    HGT,
+    OBSERVED_EVENT,
+    OBSERVED_EVENT_SHA,
+    PRODUCT,
+    free_port,
+    needs_shared,
+    official_zip_bytes,
+    reply,
+    server_fixture,
+)
+from .loopback import Server as FileServer
 
-needs_shared = pytest.mark.skipif(
-    not (EMS_DIR.is_dir() and HGT.is_file()),
-    reason=f"real data not found at {SHARED} (../shared/data beside the repository)")
+ZIP_PATH = f"/static/activations/EMSR517/{PRODUCT}_vector.zip"
+DATE = "2021-07-01T00:00:00Z"
 
 
 def overpass_answer(lon: float, lat: float) -> dict[str, Any]:
@@ -76,104 +77,43 @@ OVERPASS_STATUS = (
     "Currently running queries (pid, space limit, time limit, start time):\n")
 
 
-class Server:
-    """Loopback server: static files (404 otherwise) plus an Overpass API under ``/api``.
+class Server(FileServer):
+    """The loopback file server plus an Overpass API under ``/api``.
 
     Attributes:
-        files: URL path → body.
-        fail_503: URL path → how many of the next requests answer 503.
         overpass: The JSON answer of ``POST /api/interpreter``.
-        queries: Overpass QL of every interpreter request.
-        requests: (method, path) of every request.
     """
 
     def __init__(self) -> None:
-        self.files: dict[str, bytes] = {}
-        self.fail_503: dict[str, int] = {}
+        super().__init__()
         self.overpass: dict[str, Any] = {"elements": []}
-        self.queries: list[str] = []
-        self.requests: list[tuple[str, str]] = []
-        self.lock = threading.Lock()
-        server = self
-
-        class Handler(BaseHTTPRequestHandler):
-            def log_message(self, format: str, *args: object) -> None:  # noqa: A002
-                pass
-
-            def _reply(self, status: int, body: bytes, content_type: str) -> None:
-                self.send_response(status)
-                self.send_header("Content-Type", content_type)
-                self.send_header("Content-Length", str(len(body)))
-                self.end_headers()
-                self.wfile.write(body)
-
-            def _failing(self, path: str) -> bool:
-                with server.lock:
-                    left = server.fail_503.get(path, 0)
-                    if left:
-                        server.fail_503[path] = left - 1
-                if left:
-                    self._reply(503, b"<html>busy</html>", "text/html")
-                return bool(left)
-
-            def do_GET(self) -> None:  # noqa: N802
-                path = self.path.split("?")[0]
-                with server.lock:
-                    server.requests.append(("GET", path))
-                if self._failing(path):
-                    return
-                if path == "/api/status":
-                    self._reply(200, OVERPASS_STATUS.encode(), "text/plain")
-                elif path in server.files:
-                    self._reply(200, server.files[path], "application/octet-stream")
-                else:
-                    self.send_error(404, "Not Found")
-
-            def do_POST(self) -> None:  # noqa: N802
-                path = self.path.split("?")[0]
-                length = int(self.headers.get("Content-Length", "0"))
-                form = parse_qs(self.rfile.read(length).decode())
-                with server.lock:
-                    server.requests.append(("POST", path))
-                    server.queries.extend(form.get("data", []))
-                if self._failing(path):
-                    return
-                if path != "/api/interpreter":
-                    self.send_error(404, "Not Found")
-                    return
-                self._reply(200, json.dumps(server.overpass).encode(), "application/json")
-
-        self.httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-        self.httpd.daemon_threads = True
-        self.thread = threading.Thread(target=self.httpd.serve_forever, args=(0.05,),
-                                       daemon=True)
 
     @property
-    def base(self) -> str:
-        return f"http://127.0.0.1:{self.httpd.server_address[1]}"
+    def queries(self) -> list[str]:
+        """Overpass QL of every POST (interpreter) request, in arrival order."""
+        with self.lock:
+            seen = list(zip(self.requests, self.bodies, strict=True))
+        return [query for (method, _), body in seen if method == "POST"
+                for query in parse_qs(body.decode()).get("data", [])]
+
+    def answer(self, handler: BaseHTTPRequestHandler, method: str, path: str,
+               body: bytes) -> bool:
+        if method == "GET" and path == "/api/status":
+            reply(handler, 200, OVERPASS_STATUS.encode(), "text/plain")
+        elif method == "POST" and path == "/api/interpreter":
+            reply(handler, 200, json.dumps(self.overpass).encode(), "application/json")
+        else:
+            return False
+        return True
 
 
-@pytest.fixture
-def server() -> Iterator[Server]:
-    srv = Server()
-    srv.thread.start()
-    try:
-        yield srv
-    finally:
-        srv.httpd.shutdown()
-        srv.httpd.server_close()
+server = server_fixture(Server)
 
 
 @pytest.fixture(scope="module")
 def official_zip() -> bytes:
     """The real GeoJSON layers zipped like the official vector package (layers at its root)."""
-    if not (EMS_DIR.is_dir() and HGT.is_file()):
-        pytest.skip(f"real data not found at {SHARED} (../shared/data beside the repository)")
-    buffer = io.BytesIO()
-    with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as archive:
-        for layer in sorted(EMS_DIR.glob("*.json")):
-            archive.write(layer, arcname=layer.name)
-    return buffer.getvalue()
+    return official_zip_bytes()
 
 
 @pytest.fixture
@@ -191,13 +131,6 @@ def make_config(server: Server, **product: Any) -> Ahr2021Data:
     return Ahr2021Data(products=[EmsProduct(**fields)],
                        dem_url_template=server.base + "/dem/{lat}{lon}.hgt",
                        overpass_date=DATE, retries=2, backoff_s=0.01, timeout_s=5.0)
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port: int = sock.getsockname()[1]
-    return port
 
 
 # --- GLO-30 tile names ----------------------------------------------------------------------

@@ -3,147 +3,37 @@
 from __future__ import annotations
 
 import hashlib
-import io
 import re
-import socket
-import threading
 import time
 import zipfile
-from collections.abc import Iterator
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
 import pytest
 
 from floodrl.geo.download import DownloadError, download, safe_extract_zip, sha256_file
 
-SHARED = Path(__file__).resolve().parents[2] / ".." / "shared" / "data"
-EMS_DIR = SHARED / "emsr517_aoi15_grading_v1"
-HGT = SHARED / "srtm3" / "N50E007.hgt"
-PRODUCT = "EMSR517_AOI15_GRA_PRODUCT_r1_RTP01_v1"
-OBSERVED_EVENT = "EMSR517_AOI15_GRA_PRODUCT_observedEventA_r1_v1.json"
-OBSERVED_EVENT_SHA = "075015107cc469578ee0c91a70703d3656d304b768e459ccb68dbfd79b858f1f"
-
-needs_shared = pytest.mark.skipif(
-    not (EMS_DIR.is_dir() and HGT.is_file()),
-    reason=f"real data not found at {SHARED} (../shared/data beside the repository)")
+from .loopback import (
+    HGT,
+    OBSERVED_EVENT,
+    OBSERVED_EVENT_SHA,
+    PRODUCT,
+    Server,
+    free_port,
+    needs_shared,
+    official_zip_bytes,
+    server_fixture,
+    shared_bytes,
+)
 
 FAST = {"retries": 3, "backoff_s": 0.01, "timeout_s": 5.0, "progress": False}
 
 
-class Server:
-    """A threaded loopback file server with Range/206 support and injectable failures.
-
-    Attributes:
-        files: URL path → body.
-        fail_503: URL path → how many of the next requests answer 503.
-        drop_after: URL path → bytes sent before the connection is dropped (next request only).
-        requests: (method, path, headers) of every request, in arrival order.
-    """
-
-    def __init__(self) -> None:
-        self.files: dict[str, bytes] = {}
-        self.fail_503: dict[str, int] = {}
-        self.drop_after: dict[str, int] = {}
-        self.requests: list[tuple[str, str, dict[str, str]]] = []
-        self.lock = threading.Lock()
-        server = self
-
-        class Handler(BaseHTTPRequestHandler):
-            def log_message(self, format: str, *args: object) -> None:  # noqa: A002
-                pass
-
-            def do_GET(self) -> None:  # noqa: N802
-                path = self.path.split("?")[0]
-                with server.lock:
-                    server.requests.append(("GET", path, dict(self.headers.items())))
-                    fail = server.fail_503.get(path, 0)
-                    if fail:
-                        server.fail_503[path] = fail - 1
-                    drop = server.drop_after.pop(path, None)
-                if fail:
-                    self.send_error(503, "Service Unavailable")
-                    return
-                body = server.files.get(path)
-                if body is None:
-                    self.send_error(404, "Not Found")
-                    return
-                start, status = 0, 200
-                match = re.fullmatch(r"bytes=(\d+)-", self.headers.get("Range", ""))
-                if match:
-                    start = int(match.group(1))
-                    if start >= len(body):
-                        self.send_response(416)
-                        self.send_header("Content-Range", f"bytes */{len(body)}")
-                        self.send_header("Content-Length", "0")
-                        self.end_headers()
-                        return
-                    status = 206
-                chunk = body[start:]
-                self.send_response(status)
-                self.send_header("Content-Length", str(len(chunk)))
-                self.send_header("Accept-Ranges", "bytes")
-                if status == 206:
-                    self.send_header("Content-Range",
-                                     f"bytes {start}-{len(body) - 1}/{len(body)}")
-                self.end_headers()
-                if drop is not None:
-                    # Promise the whole body, send part of it, then hang up.
-                    self.wfile.write(chunk[:drop])
-                    self.wfile.flush()
-                    self.close_connection = True
-                    self.connection.shutdown(socket.SHUT_RDWR)
-                    return
-                self.wfile.write(chunk)
-
-        self.httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-        self.httpd.daemon_threads = True
-        self.thread = threading.Thread(target=self.httpd.serve_forever, args=(0.05,),
-                                       daemon=True)
-
-    @property
-    def base(self) -> str:
-        return f"http://127.0.0.1:{self.httpd.server_address[1]}"
-
-    def url(self, path: str) -> str:
-        return self.base + path
-
-    def gets(self, path: str) -> list[dict[str, str]]:
-        return [headers for method, p, headers in self.requests if p == path]
-
-
-@pytest.fixture
-def server() -> Iterator[Server]:
-    srv = Server()
-    srv.thread.start()
-    try:
-        yield srv
-    finally:
-        srv.httpd.shutdown()
-        srv.httpd.server_close()
-
-
-def official_zip_bytes() -> bytes:
-    """The GeoJSON layers of the real product, zipped like the official vector package."""
-    buffer = io.BytesIO()
-    with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as archive:
-        for layer in sorted(EMS_DIR.glob("*.json")):
-            archive.write(layer, arcname=layer.name)
-    return buffer.getvalue()
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port: int = sock.getsockname()[1]
-    return port
+server = server_fixture(Server)
 
 
 @pytest.fixture(scope="module")
 def hgt_bytes() -> bytes:
-    if not HGT.is_file():
-        pytest.skip(f"real data not found at {SHARED} (../shared/data beside the repository)")
-    return HGT.read_bytes()
+    return shared_bytes(HGT)
 
 
 # --- download -------------------------------------------------------------------------------

@@ -97,6 +97,13 @@ def test_plan_is_open_loop_safe_and_covers_like_the_lawnmower(plan_and_tiles: tu
     np.testing.assert_array_equal(again["trajectory"], runs[0]["trajectory"])
 
 
+def test_search_is_seeded(plan_and_tiles: tuple) -> None:
+    plan, tiles = plan_and_tiles
+    again = fit_fixed_pattern(tiles[:3], FLEET, SENSOR, SPAWN, Reward(), SMALL, seed=0)
+    np.testing.assert_array_equal(again.schedules, plan.schedules)
+    assert again.layout == plan.layout
+
+
 def test_bad_input(plan_and_tiles: tuple) -> None:
     plan, tiles = plan_and_tiles
     with pytest.raises(ValueError, match="fleet"):

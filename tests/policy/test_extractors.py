@@ -22,7 +22,7 @@ def _space(n_drones: int = 3, crop: int = 96) -> gym.spaces.Dict:
 
 def _batch(batch: int, n_drones: int = 3, crop: int = 96) -> dict[str, th.Tensor]:
     gen = th.Generator().manual_seed(0)
-    return {"image": th.rand(batch, 4 * n_drones, crop, crop, generator=gen),
+    return {"image": 255 * th.rand(batch, 4 * n_drones, crop, crop, generator=gen),
             "vector": th.rand(batch, 4 * n_drones, generator=gen)}
 
 
@@ -71,6 +71,19 @@ def test_weights_are_shared_across_drones(arch: str) -> None:
         a = extractor.encode_drones(obs)
         b = extractor.encode_drones(permuted)
     th.testing.assert_close(a[:, order], b)
+
+
+def test_downsampling_and_scaling() -> None:
+    extractor = LateFusionExtractor(_space(), "fast")
+    uint8 = th.randint(0, 256, (2, 12, 96, 96), dtype=th.uint8)
+    raw = {"image": uint8, "vector": th.zeros(2, 12)}
+    scaled = LateFusionExtractor(_space(), "fast", image_scale=1.0)
+    scaled.load_state_dict(extractor.state_dict())
+    with th.no_grad():
+        a = extractor(raw)
+        b = scaled({"image": uint8.float() / 255.0, "vector": th.zeros(2, 12)})
+    th.testing.assert_close(a, b)
+    assert policy_kwargs("fast")["normalize_images"] is False
 
 
 def test_other_fleet_sizes_and_crops() -> None:
