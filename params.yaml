@@ -52,6 +52,8 @@ fleet:
   action_repeat: 4
   horizon_s: 45.0
   min_separation_m: 50.0
+  safety_shield: true            # not in the paper: every method's joint action passes a crash-free-escape shield
+  shield_horizon_decisions: 2
 sensor:
   footprint_m: 192.0
   fov_deg: 50.0

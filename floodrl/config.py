@@ -190,7 +190,14 @@ class Tiles:
 
 @dataclass(frozen=True)
 class Fleet:
-    """The fixed-wing fleet (paper section 2.3)."""
+    """The fixed-wing fleet (paper section 2.3).
+
+    Attributes:
+        safety_shield: Run every joint action through :class:`floodrl.sim.shield.SafetyShield`
+            (replaced by the closest provably crash-free one when unsafe). Off in the paper and
+            by default here; ``params.yaml`` turns it on for every method alike.
+        shield_horizon_decisions: Free decisions the shield searches before its escape plan.
+    """
 
     n_drones: int = 3
     speed_mps: float = 25.0
@@ -200,6 +207,8 @@ class Fleet:
     action_repeat: int = 4
     horizon_s: float = 45.0
     min_separation_m: float = 50.0
+    safety_shield: bool = False
+    shield_horizon_decisions: int = 2
 
     def __post_init__(self) -> None:
         _require(self.n_drones >= 1, "fleet.n_drones", "must be >= 1")
@@ -209,6 +218,8 @@ class Fleet:
         _require(self.action_repeat >= 1, "fleet.action_repeat", "must be >= 1")
         _require(self.horizon_s > 0, "fleet.horizon_s", "must be > 0")
         _require(self.min_separation_m >= 0, "fleet.min_separation_m", "must be >= 0")
+        _require(1 <= self.shield_horizon_decisions <= 4, "fleet.shield_horizon_decisions",
+                 "must be in 1..4")
 
 
 @dataclass(frozen=True)

@@ -54,6 +54,9 @@ from numpy.typing import NDArray
 
 from floodrl.config import Fleet, Greedy, Observation, Sensor
 from floodrl.sim import kernels
+from floodrl.sim.motion import advance as _advance
+from floodrl.sim.motion import escape_ok as _escape_ok
+from floodrl.sim.motion import inside as _inside
 
 PriorHook = Callable[[int], NDArray[np.floating]]
 
@@ -151,20 +154,6 @@ def _value_map(prior: NDArray[np.float32], cov: NDArray[np.uint8], dmg: NDArray[
 
 # ---- search -----------------------------------------------------------------------------------
 @njit(cache=True)
-def _advance(x: float, y: float, th: float, action: int, step: float,
-             dtheta: float) -> tuple[float, float, float]:
-    """One physics step of :func:`floodrl.sim.kernels.step_batch` (move, then turn)."""
-    nx = x + step * math.cos(th)
-    ny = y + step * math.sin(th)
-    nth = th + (1 - action) * dtheta
-    if nth >= math.pi:
-        nth -= 2.0 * math.pi
-    elif nth < -math.pi:
-        nth += 2.0 * math.pi
-    return nx, ny, nth
-
-
-@njit(cache=True)
 def _sweep(value: NDArray[np.float64], mark: NDArray[np.int64], mark_id: int, x: float, y: float,
            th: float, half_m: float, res: float, cells: NDArray[np.int32], n_cells: int) -> tuple[
                float, int]:
@@ -216,24 +205,6 @@ def _corridor(value: NDArray[np.float64], mark: NDArray[np.int64], mark_id: int,
             if 0 <= row < h and 0 <= col < w and mark[row, col] != mark_id:
                 total += value[row, col]
     return total
-
-
-@njit(cache=True)
-def _inside(x: float, y: float, map_w: float, map_h: float, margin: float) -> bool:
-    return margin <= x <= map_w - margin and margin <= y <= map_h - margin
-
-
-@njit(cache=True)
-def _escape_ok(ea: NDArray[np.float64], eb: NDArray[np.float64], la: int, lb: int,
-               sep: float) -> bool:
-    """Whether two escape tracks keep ``sep`` apart over their common checked length."""
-    n = max(la, lb)
-    for t in range(n):
-        dx = ea[t, 0] - eb[t, 0]
-        dy = ea[t, 1] - eb[t, 1]
-        if dx * dx + dy * dy < sep * sep:
-            return False
-    return True
 
 
 @njit(cache=True)

@@ -59,6 +59,7 @@ from numpy.typing import NDArray
 
 from floodrl.config import Fleet, Observation, Reward, Sensor, Spawn
 from floodrl.sim import kernels
+from floodrl.sim.shield import SafetyShield
 from floodrl.sim.spawn import check_spawn_feasible, check_spawn_mode, spawn_poses
 from floodrl.tile import LAYERS, Tile
 
@@ -201,6 +202,12 @@ class FleetSimulator:
         self.flood_curve = np.zeros((e, self.n_dec + 1), np.float32)
         self.all_envs = np.arange(e, dtype=np.int64)
         self._weights = np.array([reward.pixel, reward.flood, reward.damaged, reward.destroyed])
+        self.overrides = np.zeros(e, np.int64)
+        self.shield: SafetyShield | None = None
+        if fleet.safety_shield:
+            self.shield = SafetyShield(fleet, (self.map_w, self.map_h),
+                                       fleet.shield_horizon_decisions)
+            self._shield_vector = np.empty((e, 4 * n), np.float32)
 
     # ---- spaces -------------------------------------------------------------------------------
     def observation_space(self) -> spaces.Dict:
@@ -255,6 +262,7 @@ class FleetSimulator:
         self.traj[e, 0] = self.poses[e]
         self.sep_stats[e] = (0.0, 0.0, math.inf)
         self.counts[e] = 0
+        self.overrides[e] = 0
         self.crash[e] = kernels.CRASH_NONE
         self.last_crash[e] = kernels.CRASH_NONE
         gains = np.zeros(4, np.int64)
@@ -311,6 +319,12 @@ class FleetSimulator:
         Returns:
             ``(rewards (E,) float64, terminated (E,) bool, truncated (E,) bool)``.
         """
+        if self.shield is not None:
+            # The executed action is the shield's; the policy keeps its own proposal.
+            self._fill_vector(self.all_envs, self._shield_vector)
+            safe, overridden = self.shield.filter(self._shield_vector, actions)
+            actions = safe.astype(np.int64, copy=False)
+            self.overrides += overridden
         args = (self.poses, actions, self.cov, self.env_tile, self.targets, self.t_phys,
                 self.traj, self.sep_stats, self.gains, self.crash, self.n_phys, self.k,
                 self.speed, self.yaw_rate, self.dt, self.half_m, self.res, self.min_sep)
@@ -374,7 +388,8 @@ class FleetSimulator:
             ``flood_curve`` float32 ``(n_decisions + 1,)``, entry ``i`` after decision ``i`` (0 =
             the start footprints); ``curve_time_s`` float32, the time of each entry
             (``min(i·dt·k, elapsed)``: the last decision of a full episode is one step short,
-            a crash ends its decision early).
+            a crash ends its decision early); ``shield_rate`` (fraction of decisions whose joint
+            action the safety shield replaced; 0 without ``fleet.safety_shield``).
         """
         dec = int(self.decision[e])
         tile = int(self.env_tile[e])
@@ -394,6 +409,7 @@ class FleetSimulator:
             "survival_s": elapsed,
             "crashed": crashed,
             "crash_cause": CRASH_CAUSES[code],
+            "shield_rate": float(self.overrides[e]) / max(dec, 1),
             "separation_mean_m": float(sep_sum / sep_n) if sep_n > 0 else math.nan,
             "separation_min_m": float(sep_min) if sep_n > 0 else math.nan,
             "discovery_curve": self.disc_curve[e, :dec + 1].copy(),
