@@ -68,6 +68,8 @@ stages:
       - floodrl/sim/kernels.py
       - floodrl/sim/spawn.py
       - floodrl/sim/vec_env.py
+      - floodrl/sim/shield.py
+      - floodrl/sim/motion.py
       - floodrl/planners/lawnmower.py
       - floodrl/geo/tiles.py
       - floodrl/tile.py
@@ -113,7 +115,17 @@ stages:
       - floodrl/planners/lawnmower.py
       - floodrl/geo/tiles.py
       - floodrl/tile.py
+      - floodrl/experiment/baselines.py
+      - floodrl/experiment/prior_model.py
+      - floodrl/experiment/replay.py
+      - floodrl/planners/fixed_pattern.py
+      - floodrl/planners/prior_lawnmower.py
+      - floodrl/planners/greedy.py
+      - floodrl/sim/shield.py
+      - floodrl/sim/motion.py
       - models/agent.zip
+      - data/tiles/train.zarr
+      - data/tiles/val.zarr
       - data/tiles/test.zarr
       - data/tiles/index.gpkg
     params:
@@ -126,7 +138,9 @@ stages:
       - reward
       - spawn
       - evaluate
+      - baselines
     outs:
+      - models/baselines
       - reports/eval/episodes.csv:
           cache: false
       - reports/eval/curves.npz

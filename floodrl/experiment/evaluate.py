@@ -12,6 +12,7 @@ stats.summarize` turns them into ``reports/metrics.json``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import zipfile
 from collections.abc import Callable, Mapping, Sequence
@@ -29,7 +30,7 @@ from floodrl.tile import Tile
 # Columns of the per-episode table, in order (curves are kept apart, see EpisodeTable).
 EPISODE_COLUMNS = ("method", "tile_id", "tile_class", "seed", "coverage", "discovery",
                    "flood_discovery", "survival_steps", "crashed", "crash_rate", "crash_cause",
-                   "separation_mean_m", "separation_min_m", "episode_return")
+                   "separation_mean_m", "separation_min_m", "shield_rate", "episode_return")
 
 
 class Predictor(Protocol):
@@ -221,6 +222,7 @@ def run_episodes(
                     "crash_rate": float(crashed), "crash_cause": str(m.get("crash_cause") or ""),
                     "separation_mean_m": _metric(m, "separation_mean_m"),
                     "separation_min_m": _metric(m, "separation_min_m"),
+                    "shield_rate": _metric(m, "shield_rate"),
                     "episode_return": float(returns[i]),
                 })
                 disc_curves.append(np.asarray(m.get("discovery_curve", [math.nan]), float))
@@ -281,13 +283,31 @@ def evaluate_methods(params: Params, root: Path, tiles: Sequence[Tile],
     if seeds is None:
         seeds = [params.evaluate.seed + k for k in range(params.evaluate.n_seeds)]
     classes = common.tile_classes(root) if (root / common.TILE_INDEX).exists() else {}
-    methods = {common.AGENT: agent,
-               common.LAWNMOWER: common.lawnmower_factory(params, tiles[0].size_m[1])}
-    return run_episodes(tiles, methods, seeds, fleet=params.fleet, sensor=params.sensor,
-                        observation=params.observation, reward=params.reward,
-                        spawn=params.spawn, spawn_mode=params.spawn.test, tile_classes=classes,
-                        deterministic=params.evaluate.deterministic,
-                        keep_trajectories=keep_trajectories)
+    methods: dict[str, Any] = {
+        common.AGENT: agent,
+        common.LAWNMOWER: common.lawnmower_factory(params, tiles[0].size_m[1]),
+    }
+    if params.baselines.methods:
+        from floodrl.experiment.baselines import baseline_methods, fit_baselines
+
+        # Fitted on the training tiles only; validation tiles only score the prior.
+        artifacts = fit_baselines(common.load_split(params, root, "train"),
+                                  common.load_split(params, root, "val"), params)
+        artifacts.save(root / common.BASELINES_DIR)
+        methods.update(baseline_methods(artifacts, params))
+    # Every trajectory is kept: the cross-tile replay (adaptation metric) needs them all.
+    from floodrl.experiment.baselines import all_pairs
+    from floodrl.experiment.replay import add_adaptation
+
+    kept = sorted(set(keep_trajectories) | set(all_pairs(tiles, seeds)))
+    table = run_episodes(tiles, methods, seeds, fleet=params.fleet, sensor=params.sensor,
+                         observation=params.observation, reward=params.reward,
+                         spawn=params.spawn, spawn_mode=params.spawn.test, tile_classes=classes,
+                         deterministic=params.evaluate.deterministic,
+                         keep_trajectories=kept)
+    rows = add_adaptation(table.rows, table.trajectories, tiles, params.sensor.footprint_m,
+                          params.reward.target_min_grade)
+    return dataclasses.replace(table, rows=rows)
 
 
 def discovery_curve_frame(table: EpisodeTable, confidence: float) -> pd.DataFrame:

@@ -10,8 +10,11 @@ import pandas as pd
 from numpy.typing import ArrayLike, NDArray
 from scipy import stats as _stats
 
-METRICS = ("coverage", "discovery", "flood_discovery", "survival_steps", "crash_rate",
-           "separation_mean_m", "separation_min_m")
+REQUIRED_METRICS = ("coverage", "discovery", "flood_discovery", "survival_steps", "crash_rate",
+                    "separation_mean_m", "separation_min_m")
+# Summarised when the episode table has them (the shield, the cross-tile replay).
+OPTIONAL_METRICS = ("shield_rate", "cross_tile_discovery", "adaptation")
+METRICS = REQUIRED_METRICS + OPTIONAL_METRICS
 GROUPS = ("all", "important", "empty")
 
 
@@ -76,6 +79,7 @@ def summarize(episodes: pd.DataFrame, confidence: float = 0.95,
     frame = episodes.copy()
     if "crash_rate" not in frame and "crashed" in frame:
         frame["crash_rate"] = frame["crashed"].astype(float)
+    metrics = [m for m in metrics if m in frame or m not in OPTIONAL_METRICS]
     missing = [m for m in (*metrics, "method", "tile_class") if m not in frame]
     if missing:
         raise ValueError(f"episodes table: missing column {missing[0]!r}")

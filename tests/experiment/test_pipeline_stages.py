@@ -15,7 +15,8 @@ from floodrl.config import Evaluate, Figures, Grid, Params, Ppo, Train
 from floodrl.experiment.common import FIGURE_FILES, METRICS
 from floodrl.experiment.evaluate import ModelFileError, run_evaluate
 from floodrl.experiment.figures import run_figures
-from floodrl.experiment.stats import GROUPS, METRICS as METRIC_NAMES
+from floodrl.experiment.stats import GROUPS
+from floodrl.experiment.stats import METRICS as METRIC_NAMES
 from floodrl.experiment.train import run_train
 from floodrl.geo.tiles import TileSet, TileSetError, index_frame, write_tile_index, write_zarr
 from floodrl.sim.fixtures import make_tile
@@ -56,6 +57,8 @@ def tiny_params() -> Params:
                     torch_threads=1, device="cpu"),
         evaluate=Evaluate(n_seeds=2),
         figures=Figures(n_spawn_samples=3, dpi=40),
+        baselines=dataclasses.replace(params.baselines, methods=["prior_lawnmower",
+                                                                 "greedy_planner"]),
     )
 
 
@@ -90,7 +93,9 @@ def test_stages_end_to_end(repo: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     assert saved["empty"]["agent"]["discovery"]["mean"] is None  # NaN: no targets on the tile
     assert summary["important"]["lawnmower"]["discovery"]["mean"] > 0
     episodes = pd.read_csv(repo / "reports" / "eval" / "episodes.csv")
-    assert len(episodes) == 2 * 2 * 2
+    assert len(episodes) == 4 * 2 * 2  # (agent, lawnmower, 2 baselines) × tiles × seeds
+    assert {"cross_tile_discovery", "adaptation", "shield_rate"} <= set(episodes.columns)
+    assert set(saved["all"]) == {"agent", "lawnmower", "prior_lawnmower", "greedy_planner"}
     curve = pd.read_csv(repo / "reports" / "eval" / "discovery_curve.csv")
     assert {"t_s", "agent", "agent_lo", "agent_hi", "lawnmower"} <= set(curve.columns)
     figures = run_figures(params, repo)

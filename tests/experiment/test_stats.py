@@ -9,7 +9,13 @@ import pandas as pd
 import pytest
 from scipy import stats
 
-from floodrl.experiment.stats import GROUPS, METRICS, mean_ci, mean_ci_curve, summarize
+from floodrl.experiment.stats import (
+    GROUPS,
+    REQUIRED_METRICS,
+    mean_ci,
+    mean_ci_curve,
+    summarize,
+)
 
 
 def test_mean_ci_matches_the_t_interval() -> None:
@@ -64,7 +70,7 @@ def test_summarize_has_the_metrics_json_shape() -> None:
     for group in GROUPS:
         assert set(summary[group]) == {"agent", "lawnmower"}
         for method in ("agent", "lawnmower"):
-            assert set(summary[group][method]) == set(METRICS)
+            assert set(summary[group][method]) == set(REQUIRED_METRICS)
             for value in summary[group][method].values():
                 assert set(value) == {"mean", "ci95"}
     assert summary["all"]["agent"]["crash_rate"]["mean"] == pytest.approx(0.2)
