@@ -465,6 +465,7 @@ def load_params(path: str | Path = "params.yaml") -> Params:
 
 ARCHS = ("paper", "fast")
 DEVICES = ("auto", "cpu", "cuda")
+LR_SCHEDULES = ("constant", "linear")
 PROFILE_SECTIONS = ("policy", "ppo", "train", "evaluate", "figures")
 
 
@@ -500,6 +501,8 @@ class Ppo:
         vf_coef: Value-loss weight.
         max_grad_norm: Gradient clipping norm.
         target_kl: Early stop of an update past this KL, or None.
+        lr_schedule: ``constant``, or ``linear`` (from ``learning_rate`` down to 0 at the last
+            step, which steadies the policy the best-model selection picks from).
         normalize_reward: Scale rewards by a running estimate of the return's standard
             deviation (SB3 ``VecNormalize(norm_obs=False)``); observations are never normalised.
     """
@@ -515,6 +518,7 @@ class Ppo:
     vf_coef: float = 0.5
     max_grad_norm: float = 0.5
     target_kl: float | None = None
+    lr_schedule: str = "constant"
     normalize_reward: bool = True
 
     def __post_init__(self) -> None:
@@ -530,6 +534,9 @@ class Ppo:
         _require(self.max_grad_norm > 0, "ppo.max_grad_norm", "must be > 0")
         _require(self.target_kl is None or self.target_kl > 0, "ppo.target_kl",
                  "must be > 0 or null")
+        _require(self.lr_schedule in LR_SCHEDULES, "ppo.lr_schedule",
+                 f"unknown schedule {self.lr_schedule!r}; expected one of "
+                 f"{', '.join(LR_SCHEDULES)}")
 
 
 @dataclass(frozen=True)
@@ -539,7 +546,15 @@ class Train:
     Attributes:
         total_timesteps: Environment decisions to train for (summed over environments).
         n_envs: Environments stepped together in one process.
+        damaged_tile_repeat: Training tiles with any target cell are drawn this many times as
+            often as the others (1 = uniform). Most tiles of an AOI are empty; the targets the
+            agent must learn to find are on few of them.
         seed: Seed of PPO, the networks and the training environments.
+        train_with_shield: Whether the *training* environments run ``fleet.safety_shield``.
+            Off by default: PPO learns from the actions it proposed, so a shield that silently
+            replaces them confuses its credit assignment (measured: coverage fell to 30-50 %
+            while it learned to lean on the shield). The agent then learns to avoid crashes
+            itself, and validation and test fly it with the shield as configured.
         torch_threads: Threads torch may use; 0 = one per CPU core.
         device: ``auto`` (CUDA when present), ``cpu`` or ``cuda``.
         eval_every_steps: Validation every this many decisions; the best model is kept.
@@ -552,7 +567,9 @@ class Train:
 
     total_timesteps: int = 350_000
     n_envs: int = 16
+    damaged_tile_repeat: int = 1
     seed: int = 0
+    train_with_shield: bool = False
     torch_threads: int = 2
     device: str = "auto"
     eval_every_steps: int = 25_000
@@ -564,6 +581,7 @@ class Train:
     def __post_init__(self) -> None:
         _require(self.total_timesteps >= 1, "train.total_timesteps", "must be >= 1")
         _require(self.n_envs >= 1, "train.n_envs", "must be >= 1")
+        _require(self.damaged_tile_repeat >= 1, "train.damaged_tile_repeat", "must be >= 1")
         _require(self.torch_threads >= 0, "train.torch_threads", "must be >= 0")
         _require(self.device in DEVICES, "train.device",
                  f"unknown device {self.device!r}; expected one of {', '.join(DEVICES)}")

@@ -23,6 +23,7 @@ EPISODES = Path("reports/eval/episodes.csv")
 CURVES = Path("reports/eval/curves.npz")
 DISCOVERY_CURVE = Path("reports/eval/discovery_curve.csv")
 METRICS = Path("reports/metrics.json")
+PAIRED = Path("reports/eval/paired.json")
 FIGURES_DIR = Path("reports/figures")
 RUNS_DIR = Path("reports/mlflow")
 FIGURE_FILES = {

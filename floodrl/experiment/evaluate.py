@@ -266,8 +266,21 @@ def tile_classes_from_index(index: pd.DataFrame) -> dict[str, str]:
 
 def evaluate_methods(params: Params, root: Path, tiles: Sequence[Tile],
                      keep_trajectories: Sequence[tuple[str, int]] = (),
-                     seeds: Sequence[int] | None = None) -> EpisodeTable:
-    """The agent (``models/agent.zip``) and the Lawnmower on ``tiles``, same env instances.
+                     seeds: Sequence[int] | None = None,
+                     fit_baselines_now: bool = True) -> EpisodeTable:
+    """The agent (``models/agent.zip``), the Lawnmower and the ``baselines.methods`` on
+    ``tiles``, all in the same env instances.
+
+    Args:
+        params: All parameters.
+        root: Repository root.
+        tiles: Tiles to fly (the test split).
+        keep_trajectories: ``(tile_id, seed)`` pairs whose trajectories are kept.
+        seeds: Episode seeds; default ``evaluate.seed + k`` for ``k < evaluate.n_seeds``.
+        fit_baselines_now: Fit the baselines on the training tiles and save them to
+            ``models/baselines`` (the evaluate stage), and add the cross-tile adaptation
+            metric; when False (the figures stage, which flies a single episode), load the
+            fitted baselines from there if present and skip the adaptation metric.
 
     Raises:
         ModelFileError: If the model is missing, corrupt or made for another environment.
@@ -288,13 +301,27 @@ def evaluate_methods(params: Params, root: Path, tiles: Sequence[Tile],
         common.LAWNMOWER: common.lawnmower_factory(params, tiles[0].size_m[1]),
     }
     if params.baselines.methods:
-        from floodrl.experiment.baselines import baseline_methods, fit_baselines
+        from floodrl.experiment.baselines import (
+            BaselineArtifacts,
+            baseline_methods,
+            fit_baselines,
+        )
 
-        # Fitted on the training tiles only; validation tiles only score the prior.
-        artifacts = fit_baselines(common.load_split(params, root, "train"),
-                                  common.load_split(params, root, "val"), params)
-        artifacts.save(root / common.BASELINES_DIR)
-        methods.update(baseline_methods(artifacts, params))
+        if fit_baselines_now:
+            # Fitted on the training tiles only; validation tiles only score the prior.
+            artifacts = fit_baselines(common.load_split(params, root, "train"),
+                                      common.load_split(params, root, "val"), params)
+            artifacts.save(root / common.BASELINES_DIR)
+            methods.update(baseline_methods(artifacts, params))
+        elif (root / common.BASELINES_DIR).exists():
+            methods.update(baseline_methods(BaselineArtifacts.load(root / common.BASELINES_DIR),
+                                            params))
+    if not fit_baselines_now:
+        return run_episodes(tiles, methods, seeds, fleet=params.fleet, sensor=params.sensor,
+                            observation=params.observation, reward=params.reward,
+                            spawn=params.spawn, spawn_mode=params.spawn.test,
+                            tile_classes=classes, deterministic=params.evaluate.deterministic,
+                            keep_trajectories=keep_trajectories)
     # Every trajectory is kept: the cross-tile replay (adaptation metric) needs them all.
     from floodrl.experiment.baselines import all_pairs
     from floodrl.experiment.replay import add_adaptation
@@ -337,7 +364,8 @@ def run_evaluate(params: Params, root: Path) -> dict[str, Any]:
     """Stage ``evaluate``: every test tile × ``evaluate.n_seeds`` seeds, agent and Lawnmower.
 
     Writes ``reports/eval/episodes.csv`` (one row per episode), ``reports/eval/curves.npz``,
-    ``reports/eval/discovery_curve.csv`` (Fig. 5 data), ``reports/metrics.json`` and
+    ``reports/eval/discovery_curve.csv`` (Fig. 5 data), ``reports/metrics.json``,
+    ``reports/eval/paired.json`` (every method minus the Lawnmower on the same episodes) and
     ``reports/mlflow/evaluate.json``.
     """
     import time
@@ -345,13 +373,13 @@ def run_evaluate(params: Params, root: Path) -> dict[str, Any]:
     import mlflow
 
     from floodrl.experiment import common
-    from floodrl.experiment.stats import summarize
+    from floodrl.experiment.stats import paired_differences, summarize
     from floodrl.experiment.tracking import log_metrics, stage_run, write_json_atomic
 
     tiles = common.load_split(params, root, "test")
     if not tiles:
         raise ValueError(f"{root / common.TILES_DIR / 'test.zarr'}: no test tiles")
-    logged = common.sections(params, (*common.ENV_SECTIONS, "evaluate"))
+    logged = common.sections(params, (*common.ENV_SECTIONS, "evaluate", "baselines"))
     with stage_run("evaluate", logged, root, params.data.scenario,
                    record=root / common.RUNS_DIR / "evaluate.json"):
         started = time.perf_counter()
@@ -363,6 +391,14 @@ def run_evaluate(params: Params, root: Path) -> dict[str, Any]:
                          root / common.DISCOVERY_CURVE)
         summary = summarize(table.rows, params.evaluate.confidence)
         write_json_atomic(root / common.METRICS, summary)
+        paired = paired_differences(table.rows, common.LAWNMOWER, params.evaluate.confidence)
+        write_json_atomic(root / common.PAIRED, paired)
+        for group, methods in paired.items():
+            for method, metrics in methods.items():
+                log_metrics({f"paired/{group}/{method}/{metric}": value["mean"]
+                             for metric, value in metrics.items()})
+                log_metrics({f"paired/{group}/{method}/{metric}_ci95": value["ci95"]
+                             for metric, value in metrics.items()})
         for group, methods in summary.items():
             for method, metrics in methods.items():
                 log_metrics({f"{group}/{method}/{metric}": value["mean"]
@@ -370,6 +406,6 @@ def run_evaluate(params: Params, root: Path) -> dict[str, Any]:
                 log_metrics({f"{group}/{method}/{metric}_ci95": value["ci95"]
                              for metric, value in metrics.items()})
         log_metrics({"eval_wall_s": wall, "n_episodes": float(len(table.rows))})
-        for path in (common.METRICS, common.EPISODES, common.DISCOVERY_CURVE):
+        for path in (common.METRICS, common.PAIRED, common.EPISODES, common.DISCOVERY_CURVE):
             mlflow.log_artifact(str(root / path), "eval")
     return summary

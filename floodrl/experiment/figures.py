@@ -227,9 +227,13 @@ def fig6_trajectories(tile: Tile, trajectories: Mapping[str, NDArray[np.float64]
 
     Background: terrain (grey), flood water (blue), damaged buildings (orange). Drone 3 is red.
     """
-    fig = Figure(figsize=(6.2 * len(trajectories), 6))
-    axes = np.atleast_1d(fig.subplots(1, len(trajectories)))
-    for ax, (method, traj) in zip(axes, trajectories.items(), strict=True):
+    cols = min(len(trajectories), 3)
+    rows = -(-len(trajectories) // cols)
+    fig = Figure(figsize=(6.2 * cols, 6 * rows))
+    axes = np.atleast_1d(fig.subplots(rows, cols)).ravel()
+    for ax in axes[len(trajectories):]:
+        ax.set_visible(False)
+    for ax, (method, traj) in zip(axes, trajectories.items(), strict=False):
         _background(ax, tile)
         traj = np.asarray(traj)
         for d in range(traj.shape[1]):
@@ -296,7 +300,7 @@ def run_figures(params: Params, root: Path) -> dict[str, str]:
         tile = pick_tile(tiles, params.figures.tile)
         seed = params.evaluate.seed + params.figures.seed
         table = evaluate_methods(params, root, [tile], keep_trajectories=[(tile.tile_id, seed)],
-                                 seeds=[seed])
+                                 seeds=[seed], fit_baselines_now=False)
         rows = pd.read_csv(root / common.EPISODES)
         curves = pd.read_csv(root / common.DISCOVERY_CURVE)
         dpi = params.figures.dpi
@@ -305,8 +309,10 @@ def run_figures(params: Params, root: Path) -> dict[str, str]:
         fig3_spawns(tile, params, params.figures.n_spawn_samples, out["fig3"], dpi)
         fig4_discovery_vs_coverage(rows, params.evaluate.confidence, out["fig4"], dpi)
         fig5_time_to_discovery(curves, out["fig5"], dpi)
+        methods = [common.LAWNMOWER, common.AGENT] + sorted(
+            {m for m, _, _ in table.trajectories} - {common.LAWNMOWER, common.AGENT})
         fig6_trajectories(tile, {m: table.trajectories[(m, tile.tile_id, seed)]
-                                 for m in (common.LAWNMOWER, common.AGENT)},
+                                 for m in methods if (m, tile.tile_id, seed) in table.trajectories},
                           out["fig6"], dpi)
         episode_gif(tile, load_agent(root / common.MODEL), params, seed, out["gif"],
                     params.figures.gif_fps, params.figures.gif_every)

@@ -20,6 +20,7 @@ from floodrl.experiment.common import (
     LAWNMOWER,
     METRICS,
     MODEL,
+    PAIRED,
     RUNS_DIR,
     TILE_INDEX,
     TILES_DIR,
@@ -37,7 +38,8 @@ from floodrl.experiment.train import run_train
 
 __all__ = [
     "AGENT", "CHECKPOINTS", "CURVES", "DISCOVERY_CURVE", "ENV_SECTIONS", "EPISODES",
-    "FIGURES_DIR", "FIGURE_FILES", "LAWNMOWER", "METRICS", "MODEL", "RUNS_DIR", "TILES_DIR",
+    "FIGURES_DIR", "FIGURE_FILES", "LAWNMOWER", "METRICS", "MODEL", "PAIRED", "RUNS_DIR",
+    "TILES_DIR",
     "TILE_INDEX", "TRAIN_HISTORY", "TRAIN_METRICS", "discovery_curve_frame", "evaluate_methods",
     "lawnmower_factory", "load_split", "run_evaluate", "run_figures", "run_train", "sections",
     "tile_classes", "write_csv",

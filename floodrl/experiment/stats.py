@@ -93,3 +93,47 @@ def summarize(episodes: pd.DataFrame, confidence: float = 0.95,
                 m, h = mean_ci(sub[metric].to_numpy(dtype=np.float64), confidence)
                 summary[group][str(method)][metric] = {"mean": m, "ci95": h}
     return summary
+
+
+def paired_differences(episodes: pd.DataFrame, reference: str = "lawnmower",
+                       confidence: float = 0.95, metrics: Sequence[str] = METRICS,
+                       groups: Iterable[str] = GROUPS
+                       ) -> dict[str, dict[str, dict[str, dict[str, float]]]]:
+    """``{group: {method: {metric: {"mean": d, "ci95": h, "n": n}}}}`` of the *paired*
+    difference ``method − reference`` over episodes flown on the same ``(tile_id, seed)``.
+
+    Every method meets the same spawns, so pairing removes the tile-to-tile and spawn-to-spawn
+    variance that dominates the unpaired intervals of :func:`summarize`; ``mean ± h`` excluding
+    0 is a paired t-test at level ``confidence``.
+
+    Raises:
+        ValueError: If the table lacks the reference method or a key column.
+    """
+    for column in ("method", "tile_id", "seed", "tile_class"):
+        if column not in episodes:
+            raise ValueError(f"episodes table: missing column {column!r}")
+    if reference not in set(episodes["method"]):
+        raise ValueError(f"episodes table: no episodes of the reference method {reference!r}")
+    metrics = [m for m in metrics if m in episodes]
+    frame = episodes.copy()
+    if "crash_rate" not in frame and "crashed" in frame:
+        frame["crash_rate"] = frame["crashed"].astype(float)
+    keys = ["tile_id", "seed"]
+    ref = frame[frame["method"] == reference].set_index(keys)
+    out: dict[str, dict[str, dict[str, dict[str, float]]]] = {}
+    for group in groups:
+        out[group] = {}
+        for method, sub in frame[frame["method"] != reference].groupby("method", sort=False):
+            rows = sub if group == "all" else sub[sub["tile_class"] == group]
+            joined = rows.set_index(keys)[metrics].join(
+                ref[metrics].add_suffix("__ref"), how="inner")
+            if joined.empty:
+                continue
+            out[group][str(method)] = {}
+            for metric in metrics:
+                diff = (joined[metric].to_numpy(dtype=np.float64)
+                        - joined[f"{metric}__ref"].to_numpy(dtype=np.float64))
+                m, h = mean_ci(diff, confidence)
+                out[group][str(method)][metric] = {
+                    "mean": m, "ci95": h, "n": int(np.isfinite(diff).sum())}
+    return out

@@ -15,6 +15,7 @@ configuration starts afresh (the folder carries a fingerprint of both).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -39,7 +40,7 @@ from floodrl.config import Params
 from floodrl.experiment.evaluate import Predictor, run_episodes
 from floodrl.experiment.stats import mean_ci
 from floodrl.experiment.tracking import MlflowWriter, log_metrics, write_json_atomic
-from floodrl.policy import policy_kwargs
+from floodrl.policy import FleetPolicy, policy_kwargs
 from floodrl.tile import Tile
 
 STATE_FILE = "state.json"
@@ -48,6 +49,9 @@ BEST_FILE = "best_model.zip"
 NORM_FILE = "vecnormalize.pkl"
 # Validation seeds are small integers; the test evaluation starts at evaluate.seed (100,000).
 VAL_SEED0 = 0
+# The last rollout observations (16 × 110 KB, twice with VecNormalize) would triple a model
+# file; a resumed run resets its environments anyway.
+_UNSAVED = ["_last_obs", "_last_original_obs", "_last_episode_starts"]
 
 
 @dataclass
@@ -160,8 +164,9 @@ def validate(controller: Predictor | Callable[[Sequence[Any]], Predictor],
     rows = table.rows
     out = {}
     for metric in ("coverage", "discovery", "flood_discovery", "survival_steps", "crash_rate",
-                   "separation_min_m", "episode_return"):
-        out[metric], _ = mean_ci(rows[metric].to_numpy(dtype=float))
+                   "separation_min_m", "episode_return", "shield_rate"):
+        if metric in rows:
+            out[metric], _ = mean_ci(rows[metric].to_numpy(dtype=float))
     for cause in ("border", "separation"):
         out[f"crash_{cause}"] = float((rows["crash_cause"] == cause).mean())
     return out
@@ -232,7 +237,7 @@ class _TrainingCallback(BaseCallback):
         self.state["history"].append(row)
         if is_better(row, self.state.get("best"), self.params.train.max_crash_rate):
             self.state["best"] = row
-            self.model.save(self.dir / f".{BEST_FILE}")
+            self.model.save(self.dir / f".{BEST_FILE}", exclude=_UNSAVED)
             (self.dir / f".{BEST_FILE}").replace(self.dir / BEST_FILE)
         log_metrics({f"val/{k}": v for k, v in row.items() if k != "step"},
                     step=self.num_timesteps)
@@ -244,7 +249,7 @@ class _TrainingCallback(BaseCallback):
 
     def save_checkpoint(self) -> None:
         """Model, normaliser, state — each written to a temporary name, then renamed."""
-        self.model.save(self.dir / f".{MODEL_FILE}")
+        self.model.save(self.dir / f".{MODEL_FILE}", exclude=_UNSAVED)
         (self.dir / f".{MODEL_FILE}").replace(self.dir / MODEL_FILE)
         env = self.model.get_env()
         if isinstance(env, VecNormalize):
@@ -275,11 +280,39 @@ def _load_state(checkpoint_dir: Path, fp: str) -> dict[str, Any] | None:
     return None
 
 
+def training_tile_list(tiles: Sequence[Tile], params: Params) -> list[Tile]:
+    """The tiles episodes are drawn from (uniformly): tiles with any target cell appear
+    ``train.damaged_tile_repeat`` times."""
+    repeat = params.train.damaged_tile_repeat
+    grade = params.reward.target_min_grade
+    out: list[Tile] = []
+    for tile in tiles:
+        out.extend([tile] * (repeat if bool((tile.damage >= grade).any()) else 1))
+    return out
+
+
+class LinearSchedule:
+    """Learning rate falling linearly from ``start`` to 0 over training (SB3 schedule)."""
+
+    def __init__(self, start: float) -> None:
+        self.start = start
+
+    def __call__(self, progress_remaining: float) -> float:
+        """SB3 passes the fraction of training left, 1 → 0."""
+        return self.start * max(progress_remaining, 0.0)
+
+
 def make_training_env(tiles: Sequence[Tile], params: Params, seed: int) -> VecEnv:
-    """The batched training environment (``spawn.train`` spawns, a tile drawn per episode)."""
+    """The batched training environment (``spawn.train`` spawns, a tile drawn per episode;
+    the safety shield only with ``train.train_with_shield``)."""
     from floodrl.sim.vec_env import BatchedFleetVecEnv
 
-    return BatchedFleetVecEnv(list(tiles), params.train.n_envs, fleet=params.fleet,
+    fleet = params.fleet
+    if hasattr(fleet, "safety_shield"):
+        fleet = dataclasses.replace(fleet, safety_shield=fleet.safety_shield
+                                    and params.train.train_with_shield)
+    return BatchedFleetVecEnv(training_tile_list(tiles, params), params.train.n_envs,
+                              fleet=fleet,
                               sensor=params.sensor, observation=params.observation,
                               reward=params.reward, spawn=params.spawn,
                               spawn_mode=params.spawn.train, seed=seed)
@@ -331,7 +364,9 @@ def train_agent(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params: 
     else:
         hp = asdict(params.ppo)
         hp.pop("normalize_reward")
-        model = PPO("MultiInputPolicy", venv, seed=cfg.seed, device=device, verbose=0,
+        if hp.pop("lr_schedule") == "linear":
+            hp["learning_rate"] = LinearSchedule(params.ppo.learning_rate)
+        model = PPO(FleetPolicy, venv, seed=cfg.seed, device=device, verbose=0,
                     policy_kwargs=policy_kwargs(params.policy.arch), **hp)
         resumed_from = 0
         state = {"fingerprint": fp, "num_timesteps": 0, "history": [], "best": None,

@@ -8,21 +8,23 @@ from floodrl.policy.extractors import (
     FAST_SPEC,
     PAPER_SPEC,
     SPECS,
+    FleetPolicy,
     LateFusionExtractor,
     LateFusionSpec,
 )
 
-__all__ = ["FAST_SPEC", "PAPER_SPEC", "SPECS", "LateFusionExtractor", "LateFusionSpec",
-           "policy_kwargs"]
+__all__ = ["FAST_SPEC", "PAPER_SPEC", "SPECS", "FleetPolicy", "LateFusionExtractor",
+           "LateFusionSpec", "policy_kwargs"]
 
 
 def policy_kwargs(arch: str) -> dict[str, Any]:
-    """``policy_kwargs`` for SB3's ``MultiInputPolicy`` with a late-fusion extractor.
+    """``policy_kwargs`` for :class:`FleetPolicy` (or SB3's ``MultiInputPolicy``) with a
+    late-fusion extractor.
 
     The extractor is shared by the policy and value heads, and the heads are single linear
     layers on its features (``net_arch=dict(pi=[], vf=[])``): the fusion MLP is the paper's
-    last hidden layer. ``normalize_images=False``: the extractor scales the uint8 image itself,
-    after downsampling it.
+    last hidden layer. ``normalize_images=False``: the extractor scales the image itself, after
+    downsampling it.
 
     Args:
         arch: ``"paper"`` or ``"fast"``.
@@ -35,7 +37,9 @@ def policy_kwargs(arch: str) -> dict[str, Any]:
                          f"{', '.join(SPECS)}")
     return {
         "features_extractor_class": LateFusionExtractor,
-        "features_extractor_kwargs": {"arch": arch},
+        # The spec itself, not its name, so a saved model rebuilds its own network even after
+        # the named presets change.
+        "features_extractor_kwargs": {"arch": SPECS[arch]},
         "net_arch": {"pi": [], "vf": []},
         "share_features_extractor": True,
         "normalize_images": False,

@@ -4,9 +4,9 @@ The observation holds, for a fleet of ``N`` drones,
 
 * ``image`` — uint8 ``(4·N, H, W)`` egocentric crops, drone-major: channels ``4·i … 4·i+3`` are
   drone ``i``'s terrain, infrastructure, flood/damage and coverage views (``H = W =
-  observation.crop_px``, 96 by default). The extractor scales it to [0, 1] itself, *after*
-  downsampling (so SB3's policy runs with ``normalize_images=False``): dividing the full-size
-  image first cost a third of a CPU training step.
+  observation.crop_px``, 96 by default). :class:`FleetPolicy` hands it to the extractor as
+  uint8, which downsamples it (antialiased, in uint8) and only then scales it to [0, 1]:
+  converting and dividing the full-size image first cost a third of a CPU training step.
 * ``vector`` — float32 ``(4·N,)``, drone-major: drone ``i``'s ``x``, ``y`` (normalised by the map
   size), ``sin θ`` and ``cos θ``.
 
@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import gymnasium as gym
 import torch as th
 import torch.nn.functional as F
+from stable_baselines3.common.policies import MultiInputActorCriticPolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
@@ -37,11 +38,12 @@ class LateFusionSpec:
     """Sizes of one late-fusion network.
 
     Attributes:
-        input_px: The crops are resampled (area averaging) to ``input_px × input_px`` pixels
-            before the CNN; equal to the observation's crop size means no resampling.
+        input_px: The crops are resampled (antialiased bilinear) to ``input_px × input_px``
+            pixels before the CNN; equal to the observation's crop size means no resampling.
         stem_channels: Output channels of the strided 5×5 stem convolution (stride 2).
-        block_channels: Output channels of each 3×3 convolution block; every block is followed by
-            ReLU and 2×2 max-pooling.
+        block_channels: Output channels of each 3×3 convolution block, each followed by ReLU.
+        pool: Blocks halve the map by 2×2 max-pooling after a stride-1 convolution (the
+            paper's), or, when False, by a stride-2 convolution (a quarter of the work).
         cnn_embed: Per-drone visual embedding size (a linear layer after flattening).
         kin_hidden: Hidden and output sizes of the per-drone kinematic MLP.
         fusion_hidden: Hidden and output sizes of the fleet fusion MLP; the last one is the
@@ -54,6 +56,7 @@ class LateFusionSpec:
     cnn_embed: int
     kin_hidden: tuple[int, ...]
     fusion_hidden: tuple[int, ...]
+    pool: bool = True
 
 
 PAPER_SPEC = LateFusionSpec(
@@ -81,12 +84,13 @@ FAST_SPEC = LateFusionSpec(
     cnn_embed=128,
     kin_hidden=(32, 32),
     fusion_hidden=(256,),
+    pool=False,
 )
-"""A CPU-sized variant of the same late fusion: crops averaged down to 32×32 px inside the
-network (6 m per pixel for the camera channels), a 16-channel 5×5 stride-2 stem (32 → 16 px), two
-3×3 blocks of 32 channels with 2×2 max-pooling (16 → 8 → 4 px, 512 values), a 128 embedding per
-drone, a 32 → 32 kinematic MLP and one fusion layer of 256. About 60× fewer multiply-adds per
-sample than :data:`PAPER_SPEC` (2.2 M against 139 M per drone)."""
+"""A CPU-sized variant of the same late fusion: crops resampled to 32×32 px inside the network
+(antialiased; 6 m per pixel for the camera channels), a 16-channel 5×5 stride-2 stem (32 → 16 px),
+two 3×3 stride-2 blocks of 32 channels (16 → 8 → 4 px, 512 values), a 128 embedding per drone, a
+32 → 32 kinematic MLP and one fusion layer of 256. About 160× fewer multiply-adds per drone than
+:data:`PAPER_SPEC` (0.9 M against 139 M)."""
 
 SPECS: dict[str, LateFusionSpec] = {"paper": PAPER_SPEC, "fast": FAST_SPEC}
 
@@ -136,8 +140,11 @@ class LateFusionExtractor(BaseFeaturesExtractor):
         ]
         in_ch = spec.stem_channels
         for out_ch in spec.block_channels:
-            convs += [nn.Conv2d(in_ch, out_ch, kernel_size=3, padding=1), nn.ReLU(),
-                      nn.MaxPool2d(2)]
+            if spec.pool:
+                convs += [nn.Conv2d(in_ch, out_ch, kernel_size=3, padding=1), nn.ReLU(),
+                          nn.MaxPool2d(2)]
+            else:
+                convs += [nn.Conv2d(in_ch, out_ch, kernel_size=3, stride=2, padding=1), nn.ReLU()]
             in_ch = out_ch
         convs.append(nn.Flatten())
         self.cnn = nn.Sequential(*convs)
@@ -154,8 +161,8 @@ class LateFusionExtractor(BaseFeaturesExtractor):
         """Per-drone embeddings before fusion.
 
         Args:
-            observations: ``image`` ``(B, 4·N, H, W)`` (raw 0–255 values, see ``image_scale``)
-                and ``vector`` ``(B, 4·N)``.
+            observations: ``image`` ``(B, 4·N, H, W)`` uint8, or float holding the raw 0–255
+                values (see ``image_scale``), and ``vector`` ``(B, 4·N)``.
 
         Returns:
             ``(B, N, per_drone_dim)`` float tensor.
@@ -163,19 +170,16 @@ class LateFusionExtractor(BaseFeaturesExtractor):
         image = observations["image"]
         batch = image.shape[0]
         crops = image.reshape(batch * self.n_drones, CHANNELS_PER_DRONE, *image.shape[-2:])
-        crops = crops.float()
         size = self.spec.input_px
         if crops.shape[-2:] != (size, size):
-            # Area averaging keeps a small target visible as a fraction instead of dropping it;
-            # a whole factor takes the (much faster) fixed-kernel pooling.
-            h, w = crops.shape[-2:]
-            if h == w and h % size == 0:
-                crops = F.avg_pool2d(crops, kernel_size=h // size)
-            else:
-                crops = F.interpolate(crops, size=(size, size), mode="area")
-        visual = self.cnn_head(self.cnn(crops * self.image_scale))
+            # Antialiased (a triangle filter as wide as the scale factor) keeps a small target
+            # visible as a fraction instead of dropping it; on uint8 input torch does it ten
+            # times faster than converting to float first.
+            crops = F.interpolate(crops, size=(size, size), mode="bilinear", antialias=True,
+                                  align_corners=False)
+        visual = self.cnn_head(self.cnn(crops.float() * self.image_scale))
         kin = self.kinematics(
-            observations["vector"].reshape(batch * self.n_drones, VECTOR_PER_DRONE))
+            observations["vector"].float().reshape(batch * self.n_drones, VECTOR_PER_DRONE))
         return th.cat([visual, kin], dim=1).reshape(batch, self.n_drones, self.per_drone_dim)
 
     def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:  # type: ignore[override]
@@ -209,3 +213,26 @@ def _check_space(space: gym.Space) -> tuple[gym.spaces.Box, gym.spaces.Box]:
         raise ValueError(f"LateFusionExtractor: vector has {vector.shape[0]} values for "
                          f"{channels // CHANNELS_PER_DRONE} drones, expected 4 per drone")
     return image, vector
+
+
+class FleetPolicy(MultiInputActorCriticPolicy):
+    """SB3's ``MultiInputActorCriticPolicy`` that hands the raw observation to the extractor.
+
+    SB3 would convert the whole ``(4·N, 96, 96)`` image to float (and divide it by 255) before
+    the extractor; :class:`LateFusionExtractor` downsamples the uint8 image first and scales the
+    small result. Requires the shared extractor (``share_features_extractor=True``).
+    """
+
+    def extract_features(  # type: ignore[override]
+            self, obs: dict[str, th.Tensor],
+            features_extractor: BaseFeaturesExtractor | None = None) -> th.Tensor:
+        """Features of a batch of raw observations (no SB3 preprocessing)."""
+        if not self.share_features_extractor:
+            raise ValueError("FleetPolicy: needs share_features_extractor=True")
+        extractor = self.features_extractor if features_extractor is None else features_extractor
+        return extractor(obs)
+
+    def predict_values(self, obs: dict[str, th.Tensor]) -> th.Tensor:  # type: ignore[override]
+        """Value estimates, through the same raw-observation path as the actor."""
+        latent_vf = self.mlp_extractor.forward_critic(self.extract_features(obs))
+        return self.value_net(latent_vf)

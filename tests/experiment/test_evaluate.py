@@ -22,7 +22,7 @@ from floodrl.experiment.evaluate import (
 )
 from floodrl.experiment.stats import summarize
 from floodrl.planners.lawnmower import LawnmowerPlanner
-from floodrl.policy import policy_kwargs
+from floodrl.policy import FleetPolicy, policy_kwargs
 from floodrl.sim.env import FleetCoverageEnv
 from floodrl.sim.fixtures import make_tile
 from floodrl.sim.vec_env import BatchedFleetVecEnv
@@ -84,7 +84,7 @@ def test_methods_meet_identical_episodes(tiles: list) -> None:  # type: ignore[t
 
 def _tiny_agent(tmp_path: Path, tiles: list, fleet: Fleet) -> Path:  # type: ignore[type-arg]
     venv = BatchedFleetVecEnv(tiles, 2, fleet=fleet, seed=0)
-    model = PPO("MultiInputPolicy", venv, n_steps=8, batch_size=16,
+    model = PPO(FleetPolicy, venv, n_steps=8, batch_size=16,
                 policy_kwargs=policy_kwargs("fast"), device="cpu")
     path = tmp_path / "agent.zip"
     model.save(path)

@@ -96,6 +96,9 @@ def test_stages_end_to_end(repo: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     assert len(episodes) == 4 * 2 * 2  # (agent, lawnmower, 2 baselines) × tiles × seeds
     assert {"cross_tile_discovery", "adaptation", "shield_rate"} <= set(episodes.columns)
     assert set(saved["all"]) == {"agent", "lawnmower", "prior_lawnmower", "greedy_planner"}
+    paired = json.loads((repo / "reports" / "eval" / "paired.json").read_text())
+    assert set(paired["all"]) == {"agent", "prior_lawnmower", "greedy_planner"}
+    assert paired["all"]["agent"]["coverage"]["n"] == 2 * 2
     curve = pd.read_csv(repo / "reports" / "eval" / "discovery_curve.csv")
     assert {"t_s", "agent", "agent_lo", "agent_hi", "lawnmower"} <= set(curve.columns)
     figures = run_figures(params, repo)

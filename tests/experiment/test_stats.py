@@ -83,3 +83,24 @@ def test_summarize_has_the_metrics_json_shape() -> None:
 def test_summarize_refuses_a_table_without_a_metric() -> None:
     with pytest.raises(ValueError, match="coverage"):
         summarize(_episodes().drop(columns="coverage"))
+
+
+def test_paired_differences_pair_by_tile_and_seed() -> None:
+    from floodrl.experiment.stats import paired_differences
+
+    episodes = _episodes()
+    agent = episodes["method"] == "agent"
+    lawn = episodes[episodes["method"] == "lawnmower"].set_index(["tile_id", "seed"])
+    # Make the agent exactly 0.1 better in coverage on every (tile, seed).
+    episodes.loc[agent, "coverage"] = [lawn.loc[(t, s), "coverage"] + 0.1 for t, s in
+                                       zip(episodes.loc[agent, "tile_id"],
+                                           episodes.loc[agent, "seed"], strict=True)]
+    paired = paired_differences(episodes)
+    assert set(paired) == set(GROUPS)
+    assert set(paired["all"]) == {"agent"}
+    cov = paired["all"]["agent"]["coverage"]
+    assert cov["mean"] == pytest.approx(0.1) and cov["ci95"] == pytest.approx(0.0, abs=1e-12)
+    assert cov["n"] == 10
+    assert paired["empty"]["agent"]["discovery"]["n"] == 0
+    with pytest.raises(ValueError, match="reference"):
+        paired_differences(episodes[episodes["method"] == "agent"])

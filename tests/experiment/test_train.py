@@ -11,7 +11,14 @@ import pytest
 from floodrl.config import ConfigError, Params, Ppo, Reward, Train, apply_profile, from_dict
 from floodrl.experiment.evaluate import load_agent
 from floodrl.experiment.tracking import stage_run
-from floodrl.experiment.train import STATE_FILE, fingerprint, is_better, train_agent
+from floodrl.experiment.train import (
+    STATE_FILE,
+    LinearSchedule,
+    fingerprint,
+    is_better,
+    train_agent,
+    training_tile_list,
+)
 from floodrl.planners.lawnmower import LawnmowerPlanner
 from floodrl.sim.fixtures import make_tile
 
@@ -23,7 +30,7 @@ def tiny_params(**train: object) -> Params:
     return dataclasses.replace(
         params,
         fleet=dataclasses.replace(params.fleet, horizon_s=12.0),
-        ppo=Ppo(n_steps=32, batch_size=64, n_epochs=1),
+        ppo=Ppo(n_steps=32, batch_size=64, n_epochs=1, lr_schedule="linear"),
         train=Train(**{"total_timesteps": 256, "n_envs": 4, "eval_every_steps": 128,
                        "checkpoint_every_steps": 128, "eval_seeds": 1, "progress_bar": False,
                        "torch_threads": 1, "device": "cpu", **train}),  # type: ignore[arg-type]
@@ -92,6 +99,19 @@ def test_an_interrupted_run_resumes_from_its_checkpoint(tmp_path: Path,
     assert fresh.resumed_from == 0
 
 
+def test_damaged_tiles_are_drawn_more_often(tiles: tuple[list, list]) -> None:  # type: ignore[type-arg]
+    village, empty = tiles[1]
+    params = tiny_params(damaged_tile_repeat=3)
+    drawn = training_tile_list([village, empty], params)
+    assert drawn.count(village) == 3 and drawn.count(empty) == 1
+    assert training_tile_list([village, empty], tiny_params()) == [village, empty]
+
+
+def test_linear_schedule() -> None:
+    schedule = LinearSchedule(1e-3)
+    assert schedule(1.0) == 1e-3 and schedule(0.5) == 5e-4 and schedule(-0.1) == 0.0
+
+
 def test_is_better_prefers_safe_then_discovering() -> None:
     safe = {"crash_rate": 0.0, "discovery": 0.5, "coverage": 0.6}
     risky = {"crash_rate": 0.5, "discovery": 0.9, "coverage": 0.7}
@@ -116,6 +136,10 @@ def test_params_out_of_range_are_refused() -> None:
         from_dict(Ppo, {"learning_rate": 0.0}, "ppo")
     with pytest.raises(ConfigError, match="train.device"):
         from_dict(Train, {"device": "tpu"}, "train")
+    with pytest.raises(ConfigError, match="ppo.lr_schedule"):
+        from_dict(Ppo, {"lr_schedule": "cosine"}, "ppo")
+    with pytest.raises(ConfigError, match="train.damaged_tile_repeat"):
+        from_dict(Train, {"damaged_tile_repeat": 0}, "train")
 
 
 def test_profiles_apply_on_top_of_the_sections() -> None:

@@ -9,7 +9,7 @@ import torch as th
 from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from floodrl.policy import policy_kwargs
+from floodrl.policy import FleetPolicy, policy_kwargs
 from floodrl.policy.extractors import PAPER_SPEC, LateFusionExtractor
 
 
@@ -73,17 +73,29 @@ def test_weights_are_shared_across_drones(arch: str) -> None:
     th.testing.assert_close(a[:, order], b)
 
 
-def test_downsampling_and_scaling() -> None:
+def test_uint8_and_float_inputs_agree() -> None:
     extractor = LateFusionExtractor(_space(), "fast")
     uint8 = th.randint(0, 256, (2, 12, 96, 96), dtype=th.uint8)
-    raw = {"image": uint8, "vector": th.zeros(2, 12)}
     scaled = LateFusionExtractor(_space(), "fast", image_scale=1.0)
     scaled.load_state_dict(extractor.state_dict())
     with th.no_grad():
-        a = extractor(raw)
-        b = scaled({"image": uint8.float() / 255.0, "vector": th.zeros(2, 12)})
-    th.testing.assert_close(a, b)
+        a = extractor({"image": uint8, "vector": th.zeros(2, 12)})
+        b = extractor({"image": uint8.float(), "vector": th.zeros(2, 12)})
+        c = scaled({"image": uint8.float() / 255.0, "vector": th.zeros(2, 12)})
+    # The uint8 path rounds the downsampled image to whole levels: equal up to that rounding.
+    th.testing.assert_close(a, b, atol=2e-2, rtol=0)
+    th.testing.assert_close(b, c, atol=1e-5, rtol=1e-5)
     assert policy_kwargs("fast")["normalize_images"] is False
+
+
+def test_a_small_target_survives_the_downsampling() -> None:
+    extractor = LateFusionExtractor(_space(), "fast")
+    image = th.zeros(1, 12, 96, 96, dtype=th.uint8)
+    image[0, 2, 40:42, 40:42] = 255  # one 4 m building on the damage channel of drone 1
+    crops = image.reshape(3, 4, 96, 96)
+    small = th.nn.functional.interpolate(crops, size=(32, 32), mode="bilinear", antialias=True)
+    assert extractor.spec.input_px == 32
+    assert int(small[0, 2].max()) > 0 and int(small.sum()) > 0
 
 
 def test_other_fleet_sizes_and_crops() -> None:
@@ -122,7 +134,7 @@ class _ToyFleetEnv(gym.Env):  # type: ignore[type-arg]
 
 @pytest.mark.parametrize("arch", ["paper", "fast"])
 def test_ppo_policy_heads_read_the_fused_features(arch: str) -> None:
-    model = PPO("MultiInputPolicy", DummyVecEnv([_ToyFleetEnv]), n_steps=8, batch_size=8,
+    model = PPO(FleetPolicy, DummyVecEnv([_ToyFleetEnv]), n_steps=8, batch_size=8,
                 policy_kwargs=policy_kwargs(arch), device="cpu")
     extractor = model.policy.features_extractor
     assert isinstance(extractor, LateFusionExtractor)
@@ -132,3 +144,9 @@ def test_ppo_policy_heads_read_the_fused_features(arch: str) -> None:
     obs = _ToyFleetEnv.observation_space.sample()
     action, _ = model.predict({k: v[None] for k, v in obs.items()}, deterministic=True)
     assert action.shape == (1, 3)
+    batch = {k: th.as_tensor(v[None]) for k, v in obs.items()}
+    values = model.policy.predict_values(batch)
+    _, values_fwd, _ = model.policy(batch)
+    th.testing.assert_close(values, values_fwd)
+    if arch == "fast":
+        model.learn(16)  # a rollout and an update through the uint8 path
