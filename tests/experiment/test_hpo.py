@@ -278,7 +278,7 @@ def test_tiny_study_end_to_end(tiny_root: Path, mlflow_db: str) -> None:
     out = H.run_hpo(params, tiny_root, hpo, baseline=_baseline())
     front = pd.read_csv(tiny_root / H.FRONT_CSV)
     assert len(front) >= 1 and set(H.OBJECTIVES) <= set(front.columns)
-    assert (front["discovery"].between(0, 1)).all() and (front["survival_steps"] <= 57).all()  # 225 steps = 57 decisions
+    assert (front["discovery"].between(0, 1)).all() and (front["survival_steps"] <= 57).all()
     assert (tiny_root / H.FIG4).stat().st_size > 1000
     selection = out["selection"]
     assert len(selection["candidates"]) == min(2, len(front))
