@@ -321,7 +321,10 @@ def _worker(root: Path, url: str, study: str, n_trials: int, env: dict[str, str]
             ) -> subprocess.Popen[bytes]:
     return subprocess.Popen(
         [sys.executable, "-m", "pipeline.hpo", "--root", str(root), "--storage", url,
-         "--study", study, "--n-trials", str(n_trials), "--search-only"],
+         "--study", study, "--n-trials", str(n_trials), "--search-only",
+         # Long enough that a trial is still training a second after it is seen running,
+         # even on an idle machine (the kill must land mid-trial).
+         "--timesteps", "2048"],
         cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
 
 
