@@ -58,6 +58,7 @@ stages:
     deps:
       - pipeline/train.py
       - floodrl/experiment/train.py
+      - floodrl/experiment/augment.py
       - floodrl/experiment/evaluate.py
       - floodrl/experiment/common.py
       - floodrl/experiment/tracking.py
@@ -107,6 +108,7 @@ stages:
       - floodrl/experiment/common.py
       - floodrl/experiment/tracking.py
       - floodrl/experiment/stats.py
+      - floodrl/experiment/decomposition.py
       - floodrl/policy/__init__.py
       - floodrl/policy/extractors.py
       - floodrl/sim/env.py
@@ -148,6 +150,12 @@ stages:
           cache: false
       - reports/metrics.json:
           cache: false
+      - reports/eval/paired.json:
+          cache: false
+      - reports/eval/decomposition.json:
+          cache: false
+      - reports/eval/decomposition.md:
+          cache: false
       - reports/mlflow/evaluate.json:
           cache: false
   figures:
@@ -165,10 +173,18 @@ stages:
       - floodrl/sim/kernels.py
       - floodrl/sim/spawn.py
       - floodrl/sim/render.py
+      - floodrl/sim/shield.py
+      - floodrl/sim/motion.py
       - floodrl/planners/lawnmower.py
+      - floodrl/experiment/baselines.py
+      - floodrl/experiment/prior_model.py
+      - floodrl/planners/fixed_pattern.py
+      - floodrl/planners/prior_lawnmower.py
+      - floodrl/planners/greedy.py
       - floodrl/geo/tiles.py
       - floodrl/tile.py
       - models/agent.zip
+      - models/baselines
       - data/tiles/test.zarr
       - reports/eval/episodes.csv
       - reports/eval/discovery_curve.csv
@@ -182,6 +198,7 @@ stages:
       - reward
       - spawn
       - evaluate
+      - baselines
       - figures
     outs:
       - reports/figures/fig1_layers.png:
@@ -205,6 +222,7 @@ metrics:
   - reports/tiles_metrics.json
   - reports/train/metrics.json
   - reports/metrics.json
+  - reports/eval/paired.json
 plots:
   - reports/figures/fig1_tile.png
   - Time to discovery (test tiles):

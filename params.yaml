@@ -60,11 +60,13 @@ sensor:
 observation:
   crop_px: 96
   coverage_window_m: 500.0
-reward:
-  pixel: 0.0001
-  flood: 0.02
-  damaged: 0.05
-  destroyed: 0.10
+  layer_window_m: 800.0          # not in the paper (null = the 192 m camera footprint): DEM, OSM and
+                                 #   flood extent over 800 m, damage grades only inside the footprint
+reward:                          # paper values in floodrl.config.Reward; flood/damaged/destroyed
+  pixel: 0.0001                  #   tuned on the val tiles (paper: 0.02 / 0.05 / 0.10, whose flood
+  flood: 0.002                   #   term outweighed damage 30:1 on flooded tiles)
+  damaged: 0.1
+  destroyed: 0.15
   survival: 0.01
   time: 0.005
   crash: 500.0
@@ -92,28 +94,34 @@ profiles:                        # what a profile sets on top of policy/ppo/trai
     ppo: {n_steps: 128, batch_size: 512, n_epochs: 4}
 policy:
   arch: fast                     # paper (late fusion on 96x96, sec. 3.5) | fast (same on 32x32)
-ppo:                             # stable_baselines3.PPO arguments
-  learning_rate: 0.0003
+ppo:                             # stable_baselines3.PPO arguments (tuned on the val tiles)
+  learning_rate: 0.0005
+  lr_schedule: linear            # constant | linear (learning_rate -> 0 at the last step)
   n_steps: 64                    # decisions per env per rollout
   batch_size: 256
-  n_epochs: 4
-  gamma: 0.99                    # per decision (0.8 s)
+  n_epochs: 3
+  gamma: 0.97                    # per decision (0.8 s)
   gae_lambda: 0.95
   clip_range: 0.2
-  ent_coef: 0.01
+  ent_coef: 0.002
   vf_coef: 0.5
   max_grad_norm: 0.5
   target_kl: null
   normalize_reward: true         # VecNormalize(norm_obs=False): rewards scaled by the return's std
 train:
-  total_timesteps: 300000        # decisions, summed over envs
+  total_timesteps: 240000        # decisions, summed over envs (~12 min on 2 CPU cores)
   n_envs: 16                     # envs stepped in one process (BatchedFleetVecEnv)
+  damaged_tile_repeat: 4         # tiles with targets drawn 4x as often (most tiles are empty)
+  augment: dihedral              # dihedral (8 rotations/reflections of every train tile) | none
+  val_augment: true              # validate on the 8 variants of each val tile (test: never)
   seed: 0
-  torch_threads: 1               # 0 = one per core
+  shield: none                   # shield in training: none | policy (flown = learned) | env
+  torch_threads: 0               # 0 = one per core (OpenMP waits passively, see floodrl.experiment)
   device: auto                   # auto (CUDA when present) | cpu | cuda
   eval_every_steps: 20000        # validation on the val tiles (test spawn); best model kept
-  eval_seeds: 4                  # episodes per val tile per validation
+  eval_seeds: 2                  # episodes per val tile (and variant) per validation
   max_crash_rate: 0.05           # a validation above this crash rate is not "best" if any is below
+  max_coverage_deficit: 0.02     # ...nor one covering > 2 points less than the Lawnmower on val
   checkpoint_every_steps: 20000  # resumable checkpoints in models/checkpoints (persisted)
   progress_bar: true
 evaluate:

@@ -235,14 +235,25 @@ class Sensor:
 
 @dataclass(frozen=True)
 class Observation:
-    """Egocentric crops (paper section 2.4)."""
+    """Egocentric crops (paper section 2.4).
+
+    Attributes:
+        crop_px: Side of every crop, pixels (P).
+        coverage_window_m: Side of the coverage-history window, metres.
+        layer_window_m: Side of the DEM/infrastructure/flood window, metres; None = the camera
+            footprint (the paper: 192 m at 2 m per pixel). Wider, the ring outside the footprint
+            shows the static priors and the flood extent but no damage grades.
+    """
 
     crop_px: int = 96
     coverage_window_m: float = 500.0
+    layer_window_m: float | None = None
 
     def __post_init__(self) -> None:
         _require(self.crop_px >= 8, "observation.crop_px", "must be >= 8")
         _require(self.coverage_window_m > 0, "observation.coverage_window_m", "must be > 0")
+        _require(self.layer_window_m is None or self.layer_window_m > 0,
+                 "observation.layer_window_m", "must be > 0 (or null for the camera footprint)")
 
 
 @dataclass(frozen=True)
@@ -507,18 +518,18 @@ class Ppo:
             deviation (SB3 ``VecNormalize(norm_obs=False)``); observations are never normalised.
     """
 
-    learning_rate: float = 3e-4
+    learning_rate: float = 5e-4
     n_steps: int = 64
     batch_size: int = 256
-    n_epochs: int = 4
-    gamma: float = 0.99
+    n_epochs: int = 3
+    gamma: float = 0.97
     gae_lambda: float = 0.95
     clip_range: float = 0.2
-    ent_coef: float = 0.01
+    ent_coef: float = 0.002
     vf_coef: float = 0.5
     max_grad_norm: float = 0.5
     target_kl: float | None = None
-    lr_schedule: str = "constant"
+    lr_schedule: str = "linear"
     normalize_reward: bool = True
 
     def __post_init__(self) -> None:
@@ -549,45 +560,66 @@ class Train:
         damaged_tile_repeat: Training tiles with any target cell are drawn this many times as
             often as the others (1 = uniform). Most tiles of an AOI are empty; the targets the
             agent must learn to find are on few of them.
+        augment: ``dihedral``: train on the 8 rotations and reflections of every training tile
+            (:mod:`floodrl.experiment.augment`); ``none``: on the tiles as they are.
+        val_augment: Validate on the 8 variants of every validation tile too (a less noisy
+            model selection from few validation tiles; the test tiles are never augmented).
         seed: Seed of PPO, the networks and the training environments.
-        train_with_shield: Whether the *training* environments run ``fleet.safety_shield``.
-            Off by default: PPO learns from the actions it proposed, so a shield that silently
-            replaces them confuses its credit assignment (measured: coverage fell to 30-50 %
-            while it learned to lean on the shield). The agent then learns to avoid crashes
-            itself, and validation and test fly it with the shield as configured.
+        shield: How training meets ``fleet.safety_shield`` (validation and test always fly
+            the environment's shield as configured). ``none`` (default): no shield in
+            training; the agent learns to avoid crashes itself (validation: 0 crashes, the
+            shield overriding 0.2-3 % of its decisions). ``policy``: the policy's sampled
+            actions pass the shield before they are flown *and stored*, so PPO learns from the
+            actions actually flown (measured: it never learns to avoid unsafe proposals, whose
+            probability no update touches; the shield then overrides ~50 % of its greedy
+            actions). ``env``: the training environments shield the actions and PPO learns from
+            its proposals (measured: it leans on the shield, coverage fell to 30-50 %).
         torch_threads: Threads torch may use; 0 = one per CPU core.
         device: ``auto`` (CUDA when present), ``cpu`` or ``cuda``.
         eval_every_steps: Validation every this many decisions; the best model is kept.
         eval_seeds: Episodes per validation tile at each validation.
         max_crash_rate: A validation counts for the best model only when its crash rate is at
-            most this; if none qualifies, the safest (then most discovering) one is kept.
+            most this ...
+        max_coverage_deficit: ... and its coverage at most this below the Lawnmower's on the
+            same validation episodes (a fraction; discovery bought by covering less is not
+            what the study compares). If none qualifies, the safest, then best-covering one is
+            kept.
         checkpoint_every_steps: A resumable checkpoint every this many decisions.
         progress_bar: Show a tqdm progress bar on stderr.
     """
 
-    total_timesteps: int = 350_000
+    total_timesteps: int = 240_000
     n_envs: int = 16
-    damaged_tile_repeat: int = 1
+    damaged_tile_repeat: int = 4
+    augment: str = "dihedral"
+    val_augment: bool = True
     seed: int = 0
-    train_with_shield: bool = False
-    torch_threads: int = 2
+    shield: str = "none"
+    torch_threads: int = 0
     device: str = "auto"
-    eval_every_steps: int = 25_000
-    eval_seeds: int = 4
+    eval_every_steps: int = 20_000
+    eval_seeds: int = 2
     max_crash_rate: float = 0.05
-    checkpoint_every_steps: int = 25_000
+    max_coverage_deficit: float = 0.02
+    checkpoint_every_steps: int = 20_000
     progress_bar: bool = True
 
     def __post_init__(self) -> None:
         _require(self.total_timesteps >= 1, "train.total_timesteps", "must be >= 1")
         _require(self.n_envs >= 1, "train.n_envs", "must be >= 1")
         _require(self.damaged_tile_repeat >= 1, "train.damaged_tile_repeat", "must be >= 1")
+        _require(self.shield in ("policy", "env", "none"), "train.shield",
+                 f"unknown shield mode {self.shield!r}; expected policy, env or none")
+        _require(self.augment in ("none", "dihedral"), "train.augment",
+                 f"unknown augmentation {self.augment!r}; expected none or dihedral")
         _require(self.torch_threads >= 0, "train.torch_threads", "must be >= 0")
         _require(self.device in DEVICES, "train.device",
                  f"unknown device {self.device!r}; expected one of {', '.join(DEVICES)}")
         _require(self.eval_every_steps >= 1, "train.eval_every_steps", "must be >= 1")
         _require(self.eval_seeds >= 1, "train.eval_seeds", "must be >= 1")
         _require(0 <= self.max_crash_rate <= 1, "train.max_crash_rate", "must be in [0, 1]")
+        _require(0 <= self.max_coverage_deficit <= 1, "train.max_coverage_deficit",
+                 "must be in [0, 1]")
         _require(self.checkpoint_every_steps >= 1, "train.checkpoint_every_steps", "must be >= 1")
 
 

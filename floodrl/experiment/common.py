@@ -24,6 +24,7 @@ CURVES = Path("reports/eval/curves.npz")
 DISCOVERY_CURVE = Path("reports/eval/discovery_curve.csv")
 METRICS = Path("reports/metrics.json")
 PAIRED = Path("reports/eval/paired.json")
+DECOMPOSITION = Path("reports/eval/decomposition.json")
 FIGURES_DIR = Path("reports/figures")
 RUNS_DIR = Path("reports/mlflow")
 FIGURE_FILES = {

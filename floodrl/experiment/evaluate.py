@@ -365,16 +365,23 @@ def run_evaluate(params: Params, root: Path) -> dict[str, Any]:
 
     Writes ``reports/eval/episodes.csv`` (one row per episode), ``reports/eval/curves.npz``,
     ``reports/eval/discovery_curve.csv`` (Fig. 5 data), ``reports/metrics.json``,
-    ``reports/eval/paired.json`` (every method minus the Lawnmower on the same episodes) and
-    ``reports/mlflow/evaluate.json``.
+    ``reports/eval/paired.json`` (every method minus the Lawnmower on the same episodes),
+    ``reports/eval/decomposition.json`` and ``.md`` (the agent's gain split into path fit and
+    adaptation, :mod:`floodrl.experiment.decomposition`) and ``reports/mlflow/evaluate.json``.
     """
     import time
 
     import mlflow
 
     from floodrl.experiment import common
+    from floodrl.experiment.decomposition import decompose, markdown_table
     from floodrl.experiment.stats import paired_differences, summarize
-    from floodrl.experiment.tracking import log_metrics, stage_run, write_json_atomic
+    from floodrl.experiment.tracking import (
+        log_metrics,
+        stage_run,
+        write_json_atomic,
+        write_text_atomic,
+    )
 
     tiles = common.load_split(params, root, "test")
     if not tiles:
@@ -393,6 +400,13 @@ def run_evaluate(params: Params, root: Path) -> dict[str, Any]:
         write_json_atomic(root / common.METRICS, summary)
         paired = paired_differences(table.rows, common.LAWNMOWER, params.evaluate.confidence)
         write_json_atomic(root / common.PAIRED, paired)
+        if "cross_tile_discovery" in table.rows:
+            parts = decompose(table.rows, common.AGENT, common.LAWNMOWER,
+                              confidence=params.evaluate.confidence)
+            write_json_atomic(root / common.DECOMPOSITION, parts)
+            write_text_atomic(root / common.DECOMPOSITION.with_suffix(".md"), markdown_table(
+                parts, f"{params.data.scenario}: discovery gain over the Lawnmower"))
+            log_metrics({f"decomposition/{k}": v["mean"] for k, v in parts.items()})
         for group, methods in paired.items():
             for method, metrics in methods.items():
                 log_metrics({f"paired/{group}/{method}/{metric}": value["mean"]
@@ -406,6 +420,8 @@ def run_evaluate(params: Params, root: Path) -> dict[str, Any]:
                 log_metrics({f"{group}/{method}/{metric}_ci95": value["ci95"]
                              for metric, value in metrics.items()})
         log_metrics({"eval_wall_s": wall, "n_episodes": float(len(table.rows))})
-        for path in (common.METRICS, common.PAIRED, common.EPISODES, common.DISCOVERY_CURVE):
-            mlflow.log_artifact(str(root / path), "eval")
+        for path in (common.METRICS, common.PAIRED, common.EPISODES, common.DISCOVERY_CURVE,
+                     common.DECOMPOSITION, common.DECOMPOSITION.with_suffix(".md")):
+            if (root / path).exists():
+                mlflow.log_artifact(str(root / path), "eval")
     return summary

@@ -116,9 +116,12 @@ def fig2_observation(tile: Tile, params: Params, seed: int, path: Path, dpi: int
                      decisions: int = 12) -> Path:
     """Fig. 2: the four egocentric channels of drone 1 after ``decisions`` straight decisions.
 
-    The coverage channel spans ``observation.coverage_window_m``; the yellow dotted square on it
-    marks the region the other three channels show (the camera footprint).
+    The coverage channel spans ``observation.coverage_window_m``, the other three the layer
+    window (``observation.layer_window_m``, by default the camera footprint); the yellow dotted
+    squares mark the camera footprint on every channel that is wider than it.
     """
+    from floodrl.sim.env import layer_window_m
+
     env = _env([tile], params, params.spawn.test)
     obs, _ = env.reset(seed=seed, options={"tile_index": 0})
     straight = np.ones(params.fleet.n_drones, dtype=np.int64)
@@ -137,13 +140,19 @@ def fig2_observation(tile: Tile, params: Params, seed: int, path: Path, dpi: int
         ax.set_title(title)
         ax.set_xticks([])
         ax.set_yticks([])
-    side = crop * params.sensor.footprint_m / params.observation.coverage_window_m
-    off = (crop - side) / 2 - 0.5
-    axes[3].add_patch(Rectangle((off, off), side, side, fill=False, edgecolor="yellow",
-                                linestyle=":", linewidth=2))
+    layers_m = layer_window_m(params.sensor, params.observation)
+    footprint = params.sensor.footprint_m
+    for c, window in enumerate((layers_m, layers_m, layers_m,
+                                params.observation.coverage_window_m)):
+        if window <= footprint:
+            continue
+        side = crop * footprint / window
+        off = (crop - side) / 2 - 0.5
+        axes[c].add_patch(Rectangle((off, off), side, side, fill=False, edgecolor="yellow",
+                                    linestyle=":", linewidth=2))
     fig.suptitle(f"Egocentric observation of drone 1 (heading up), tile {tile.tile_id}: "
-                 f"{params.sensor.footprint_m:g} m crops, coverage over "
-                 f"{params.observation.coverage_window_m:g} m")
+                 f"layers over {layers_m:g} m (damage inside the {footprint:g} m footprint), "
+                 f"coverage over {params.observation.coverage_window_m:g} m")
     return save_figure(fig, path, dpi)
 
 

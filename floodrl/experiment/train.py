@@ -37,6 +37,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 from tqdm import tqdm
 
 from floodrl.config import Params
+from floodrl.experiment.augment import augment
 from floodrl.experiment.evaluate import Predictor, run_episodes
 from floodrl.experiment.stats import mean_ci
 from floodrl.experiment.tracking import MlflowWriter, log_metrics, write_json_atomic
@@ -142,15 +143,27 @@ def _score(row: Mapping[str, float]) -> float:
 
 
 def is_better(row: Mapping[str, float], best: Mapping[str, float] | None,
-              max_crash_rate: float) -> bool:
-    """Whether validation ``row`` beats ``best``: safe beats unsafe, then higher score."""
+              max_crash_rate: float, min_coverage: float = -math.inf) -> bool:
+    """Whether validation ``row`` beats ``best``.
+
+    A validation *qualifies* when its crash rate is at most ``max_crash_rate`` and its coverage
+    at least ``min_coverage``; a qualifying one beats one that does not; among qualifying ones
+    the higher discovery wins; among the others the lower crash rate, then the higher coverage.
+    """
     if best is None:
         return True
-    safe, best_safe = row["crash_rate"] <= max_crash_rate, best["crash_rate"] <= max_crash_rate
-    if safe != best_safe:
-        return safe
-    if not safe and row["crash_rate"] != best["crash_rate"]:
-        return row["crash_rate"] < best["crash_rate"]
+
+    def qualifies(r: Mapping[str, float]) -> bool:
+        coverage = r.get("coverage")
+        return r["crash_rate"] <= max_crash_rate and (coverage or 0.0) >= min_coverage
+
+    ok, best_ok = qualifies(row), qualifies(best)
+    if ok != best_ok:
+        return ok
+    if not ok:
+        if row["crash_rate"] != best["crash_rate"]:
+            return row["crash_rate"] < best["crash_rate"]
+        return (row.get("coverage") or 0.0) > (best.get("coverage") or 0.0)
     return _score(row) > _score(best)
 
 
@@ -189,6 +202,9 @@ class _TrainingCallback(BaseCallback):
         self.bar: tqdm | None = None
         self.t0 = time.monotonic()
         self.steps0 = 0
+        baseline = state.get("baseline") or {}
+        self.min_coverage = (baseline["coverage"] - params.train.max_coverage_deficit
+                             if baseline.get("coverage") is not None else -math.inf)
 
     def _on_training_start(self) -> None:
         self.bar = tqdm(total=self.total, initial=self.num_timesteps, unit="step",
@@ -235,7 +251,8 @@ class _TrainingCallback(BaseCallback):
         row["step"] = float(self.num_timesteps)
         row["wall_s"] = float(self.state.get("wall_s_before", 0.0) + time.monotonic() - self.t0)
         self.state["history"].append(row)
-        if is_better(row, self.state.get("best"), self.params.train.max_crash_rate):
+        if is_better(row, self.state.get("best"), self.params.train.max_crash_rate,
+                     self.min_coverage):
             self.state["best"] = row
             self.model.save(self.dir / f".{BEST_FILE}", exclude=_UNSAVED)
             (self.dir / f".{BEST_FILE}").replace(self.dir / BEST_FILE)
@@ -281,14 +298,21 @@ def _load_state(checkpoint_dir: Path, fp: str) -> dict[str, Any] | None:
 
 
 def training_tile_list(tiles: Sequence[Tile], params: Params) -> list[Tile]:
-    """The tiles episodes are drawn from (uniformly): tiles with any target cell appear
+    """The tiles episodes are drawn from (uniformly): the training tiles (with their dihedral
+    variants under ``train.augment: dihedral``), those with any target cell
     ``train.damaged_tile_repeat`` times."""
     repeat = params.train.damaged_tile_repeat
     grade = params.reward.target_min_grade
     out: list[Tile] = []
-    for tile in tiles:
+    for tile in augment(tiles, params.train.augment):
         out.extend([tile] * (repeat if bool((tile.damage >= grade).any()) else 1))
     return out
+
+
+def validation_tiles(tiles: Sequence[Tile], params: Params) -> list[Tile]:
+    """The tiles validations fly: the validation tiles, with their dihedral variants when
+    ``train.val_augment``."""
+    return augment(tiles, "dihedral" if params.train.val_augment else "none")
 
 
 class LinearSchedule:
@@ -304,13 +328,12 @@ class LinearSchedule:
 
 def make_training_env(tiles: Sequence[Tile], params: Params, seed: int) -> VecEnv:
     """The batched training environment (``spawn.train`` spawns, a tile drawn per episode;
-    the safety shield only with ``train.train_with_shield``)."""
+    the environment's safety shield only with ``train.shield: env``)."""
     from floodrl.sim.vec_env import BatchedFleetVecEnv
 
     fleet = params.fleet
-    if hasattr(fleet, "safety_shield"):
-        fleet = dataclasses.replace(fleet, safety_shield=fleet.safety_shield
-                                    and params.train.train_with_shield)
+    if fleet.safety_shield and params.train.shield != "env":
+        fleet = dataclasses.replace(fleet, safety_shield=False)
     return BatchedFleetVecEnv(training_tile_list(tiles, params), params.train.n_envs,
                               fleet=fleet,
                               sensor=params.sensor, observation=params.observation,
@@ -345,6 +368,7 @@ def train_agent(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params: 
     if not val_tiles:
         raise ValueError("train: no validation tiles")
     cfg = params.train
+    val_tiles = validation_tiles(val_tiles, params)
     device = select_device(cfg.device)
     set_torch_threads(cfg.torch_threads)
     fp = fingerprint(params, train_tiles, val_tiles)
@@ -373,6 +397,15 @@ def train_agent(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params: 
                  "next_eval": cfg.eval_every_steps, "next_checkpoint": cfg.checkpoint_every_steps,
                  "baseline": None, "wall_s_before": 0.0}
     model.set_logger(Logger(None, [MlflowWriter()]))
+    if params.fleet.safety_shield and cfg.shield == "policy":
+        from floodrl.sim.shield import SafetyShield
+
+        height_m, width_m = train_tiles[0].size_m
+        policy = model.policy
+        if not isinstance(policy, FleetPolicy):
+            raise ValueError(f"{checkpoint_dir / MODEL_FILE}: not a FleetPolicy model")
+        policy.action_shield = SafetyShield(params.fleet, (width_m, height_m),
+                                            params.fleet.shield_horizon_decisions)
 
     if baseline is not None and not state.get("baseline"):
         state["baseline"] = validate(baseline, val_tiles, params, cfg.eval_seeds)

@@ -54,6 +54,7 @@ from numpy.typing import NDArray
 
 from floodrl.config import Fleet, Greedy, Observation, Sensor
 from floodrl.sim import kernels
+from floodrl.sim.env import layer_window_m
 from floodrl.sim.motion import advance as _advance
 from floodrl.sim.motion import escape_ok as _escape_ok
 from floodrl.sim.motion import inside as _inside
@@ -67,26 +68,30 @@ _N_ESC = 5  # straight-0 left/right, straight-M left/right, the previous plan's 
 @njit(cache=True)
 def _reveal(image: NDArray[np.uint8], poses: NDArray[np.float64], prior: NDArray[np.float32],
             seen: NDArray[np.uint8], dmg: NDArray[np.float64], exp: NDArray[np.float64],
-            layer_step_m: float, res: float, factor: int, damaged_value: int) -> None:
+            layer_step_m: float, half_m: float, res: float, factor: int,
+            damaged_value: int) -> None:
     """Read each drone's flood/damage channel back into the map; count revealed damage.
 
-    Every map pixel a crop pixel sampled (the env's nearest-neighbour sampling) is marked seen
-    once; ``dmg`` and ``exp`` (planning grid) get its damage (channel value ``>=
-    damaged_value``) and its prior probability.
+    Only the crop pixels inside the camera footprint carry damage grades
+    (:func:`floodrl.sim.kernels.footprint_crop_range`). Every map pixel such a crop pixel
+    sampled (the env's nearest-neighbour sampling) is marked seen once; ``dmg`` and ``exp``
+    (planning grid) get its damage (channel value ``>= damaged_value``) and its prior
+    probability.
     """
     h_px, w_px = seen.shape
     map_h = h_px * res
     p = image.shape[1]
+    lo, hi = kernels.footprint_crop_range(p, layer_step_m, half_m)
     for d in range(poses.shape[0]):
         c = math.cos(poses[d, 2])
         s = math.sin(poses[d, 2])
         row0, col0, dri, dci, drj, dcj = kernels._crop_frame(poses[d, 0], poses[d, 1], c, s,
                                                              layer_step_m, res, map_h, p)
         chan = image[4 * d + 2]
-        for i in range(p):
+        for i in range(lo, hi + 1):
             ri = row0 + i * dri
             ci = col0 + i * dci
-            for j in range(p):
+            for j in range(lo, hi + 1):
                 rf = ri + j * drj
                 cf = ci + j * dcj
                 if rf < 0.0 or rf >= h_px or cf < 0.0 or cf >= w_px:
@@ -606,7 +611,7 @@ class GreedyPlanner:
         self.n_phys = max(1, int(round(fleet.horizon_s / fleet.dt_s)))
         self.min_sep = float(fleet.min_separation_m)
         self.half_m = 0.5 * float(sensor.footprint_m)
-        self.layer_step_m = float(sensor.footprint_m) / int(observation.crop_px)
+        self.layer_step_m = layer_window_m(sensor, observation) / int(observation.crop_px)
         self.damaged_value = int(GRADE_VALUES[int(min_grade)])
         self.radius = max(0, int(round(config.update_radius_m / self.plan_res)))
         self.esc_dec = int(round(config.escape_straight_m / (self.speed * self.dt * self.k)))
@@ -675,7 +680,8 @@ class GreedyPlanner:
                             self.speed, self.yaw_rate, self.dt, self.half_m, self.res)
         if image is not None:
             _reveal(np.ascontiguousarray(image, np.uint8), poses, st.prior, st.seen, st.dmg,
-                    st.exp, self.layer_step_m, self.res, self.factor, self.damaged_value)
+                    st.exp, self.layer_step_m, self.half_m, self.res, self.factor,
+                    self.damaged_value)
         value = _value_map(st.prior, st.cov, st.dmg, st.exp, self.factor, self.radius,
                            float(cfg.update_strength), float(cfg.coverage_weight))
         steps_left = max(1, self.n_phys - st.decision * self.k)

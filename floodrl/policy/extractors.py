@@ -21,8 +21,10 @@ read. The heads for ``MultiDiscrete([3] * N)`` are SB3's (one linear layer from 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import gymnasium as gym
+import numpy as np
 import torch as th
 import torch.nn.functional as F
 from stable_baselines3.common.policies import MultiInputActorCriticPolicy
@@ -216,12 +218,39 @@ def _check_space(space: gym.Space) -> tuple[gym.spaces.Box, gym.spaces.Box]:
 
 
 class FleetPolicy(MultiInputActorCriticPolicy):
-    """SB3's ``MultiInputActorCriticPolicy`` that hands the raw observation to the extractor.
+    """SB3's ``MultiInputActorCriticPolicy`` that hands the raw observation to the extractor,
+    with an optional safety shield on the actions it samples.
 
     SB3 would convert the whole ``(4·N, 96, 96)`` image to float (and divide it by 255) before
     the extractor; :class:`LateFusionExtractor` downsamples the uint8 image first and scales the
     small result. Requires the shared extractor (``share_features_extractor=True``).
+
+    Attributes:
+        action_shield: None, or an object with ``filter(vector (B, 4N), actions (B, N)) ->
+            (safe actions, overridden)`` (:class:`floodrl.sim.shield.SafetyShield`). When set,
+            :meth:`forward` — what PPO's rollouts call — returns the *shielded* actions with
+            their log-probabilities, so PPO learns from what was flown instead of from
+            proposals a shield silently replaced. Not saved with the model; ``predict`` (test
+            time) leaves actions unshielded, for the environment's own shield.
     """
+
+    action_shield: Any = None
+
+    def forward(self, obs: dict[str, th.Tensor],  # type: ignore[override]
+                deterministic: bool = False) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """Actions, values and log-probabilities of a batch; shielded when a shield is set."""
+        features = self.extract_features(obs)
+        latent_pi, latent_vf = self.mlp_extractor(features)
+        values = self.value_net(latent_vf)
+        distribution = self._get_action_dist_from_latent(latent_pi)
+        actions = distribution.get_actions(deterministic=deterministic)
+        if self.action_shield is not None:
+            safe, _ = self.action_shield.filter(obs["vector"].detach().cpu().numpy(),
+                                                actions.detach().cpu().numpy())
+            actions = th.as_tensor(np.asarray(safe), dtype=actions.dtype, device=actions.device)
+        log_prob = distribution.log_prob(actions)
+        actions = actions.reshape((-1, *self.action_space.shape))  # type: ignore[misc]
+        return actions, values, log_prob
 
     def extract_features(  # type: ignore[override]
             self, obs: dict[str, th.Tensor],

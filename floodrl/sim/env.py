@@ -21,7 +21,10 @@ Observation ``Dict``:
   buildings, 168 roads, 255 water), ``2`` flood/damage (0 dry and undamaged, ``FLOOD_VALUE`` = 85
   flood, damage grade 1/2/3 = 128/192/255; the damage value wins where both), ``3`` coverage
   (255 scanned, 0 not yet). Channels 0–2 are a ``sensor.footprint_m`` (192 m) window at
-  ``footprint_m / P`` (2 m) per pixel — what the camera sees; channel 3 is an
+  ``footprint_m / P`` (2 m) per pixel — what the camera sees — or, with
+  ``observation.layer_window_m`` set, a wider window of the static priors: there DEM, OSM and
+  the flood extent cover the whole crop, the damage grades only the camera footprint at its
+  centre (damage is what the drones search for; the rest is known before take-off). Channel 3 is an
   ``observation.coverage_window_m`` (500 m) window resampled to ``P × P`` (5.2 m per pixel). Each
   crop is centred on the drone and rotated so that its heading points **up** (row 0 ahead, column
   ``P − 1`` to its right). Sampling is nearest-neighbour: each crop pixel takes the grid cell that
@@ -79,6 +82,13 @@ def flood_damage_layer(flood: NDArray[np.uint8], damage: NDArray[np.uint8]) -> N
     out = lut[np.minimum(damage, 3)]
     out[(flood > 0) & (damage == 0)] = FLOOD_VALUE
     return out
+
+
+def layer_window_m(sensor: Sensor, observation: Observation) -> float:
+    """Side of the DEM/infrastructure/flood crop, metres: ``observation.layer_window_m``, or the
+    camera footprint (the paper) when that is None."""
+    window = observation.layer_window_m
+    return float(sensor.footprint_m if window is None else window)
 
 
 def _check_tiles(tiles: Sequence[Tile], sensor: Sensor) -> None:
@@ -160,7 +170,7 @@ class FleetSimulator:
         self.map_h, self.map_w = self.h_px * self.res, self.w_px * self.res
         check_spawn_feasible(spawn_mode, self.n_drones, self.map_w, self.map_h, spawn)
         self.crop_px = int(observation.crop_px)
-        self.layer_step_m = sensor.footprint_m / self.crop_px
+        self.layer_step_m = layer_window_m(sensor, observation) / self.crop_px
         self.cov_step_m = observation.coverage_window_m / self.crop_px
         self.half_m = 0.5 * sensor.footprint_m
         self.speed = float(fleet.speed_mps)
@@ -172,7 +182,7 @@ class FleetSimulator:
         self.min_sep = float(fleet.min_separation_m)
 
         n_t, n, h, w = len(self.tiles), self.n_drones, self.h_px, self.w_px
-        self.layers = np.empty((n_t, h, w, 3), np.uint8)
+        self.layers = np.empty((n_t, h, w, 4), np.uint8)
         self.targets = np.empty((n_t, h, w), np.uint8)
         self.n_target = np.empty(n_t, np.int64)
         self.n_flood = np.empty(n_t, np.int64)
@@ -180,6 +190,7 @@ class FleetSimulator:
             self.layers[t, :, :, 0] = tile.dem
             self.layers[t, :, :, 1] = tile.infra
             self.layers[t, :, :, 2] = flood_damage_layer(tile.flood, tile.damage)
+            self.layers[t, :, :, 3] = np.where(tile.flood > 0, FLOOD_VALUE, 0)
             self.targets[t] = kernels.target_codes(tile.flood, tile.damage,
                                                    reward.target_min_grade)
             self.n_target[t] = int((tile.damage >= reward.target_min_grade).sum())
@@ -351,7 +362,7 @@ class FleetSimulator:
         """Write the observations of ``envs`` into ``image`` ``(M, 4N, P, P)`` and ``vector``
         ``(M, 4N)``."""
         kernels.render_batch(self.poses, envs, self.cov, self.env_tile, self.layers,
-                             self.layer_step_m, self.cov_step_m, self.res, image)
+                             self.layer_step_m, self.cov_step_m, self.half_m, self.res, image)
         self._fill_vector(envs, vector)
 
     def _fill_vector(self, envs: NDArray[np.int64], vector: NDArray[np.float32]) -> None:

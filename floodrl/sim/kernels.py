@@ -367,8 +367,23 @@ def _span(a: float, da: float, lim: int, p: int) -> tuple[int, int]:
 
 
 @njit(cache=True)
+def footprint_crop_range(p: int, layer_step_m: float, half_m: float) -> tuple[int, int]:
+    """Crop rows (and columns) ``[lo, hi]`` whose pixel centres lie inside the camera footprint.
+
+    A layer crop wider than the footprint (``observation.layer_window_m``) shows the damage
+    grades only there; the ring outside it shows the static priors (DEM, OSM, flood extent).
+    With the paper's window (the footprint itself) this is the whole crop, ``[0, p − 1]``.
+    """
+    q = half_m / layer_step_m
+    lo = max(0, int(math.ceil(0.5 * p - 0.5 - q - 1e-9)))
+    hi = min(p - 1, int(math.floor(0.5 * p - 0.5 + q + 1e-9)))
+    return lo, hi
+
+
+@njit(cache=True)
 def _crop_layers(lay: NDArray[np.uint8], frame: tuple[float, float, float, float, float, float],
-                 o0: NDArray[np.uint8], o1: NDArray[np.uint8], o2: NDArray[np.uint8]) -> None:
+                 o0: NDArray[np.uint8], o1: NDArray[np.uint8], o2: NDArray[np.uint8],
+                 lo: int, hi: int) -> None:
     row0, col0, dri, dci, drj, dcj = frame
     h_px, w_px = lay.shape[0], lay.shape[1]
     p = o0.shape[0]
@@ -381,6 +396,8 @@ def _crop_layers(lay: NDArray[np.uint8], frame: tuple[float, float, float, float
         j1 = min(r1, c1)
         if j0 > j1:
             j0, j1 = p, p - 1
+        # Columns [k0, k1] of this row are inside the footprint: damage grades, else flood only.
+        k0, k1 = (lo, hi) if lo <= i <= hi else (p, p - 1)
         for j in range(j0):
             o0[i, j] = 0
             o1[i, j] = 0
@@ -390,7 +407,7 @@ def _crop_layers(lay: NDArray[np.uint8], frame: tuple[float, float, float, float
             cc = int(ci + j * dcj)
             o0[i, j] = lay[r, cc, 0]
             o1[i, j] = lay[r, cc, 1]
-            o2[i, j] = lay[r, cc, 2]
+            o2[i, j] = lay[r, cc, 2] if k0 <= j <= k1 else lay[r, cc, 3]
         for j in range(j1 + 1, p):
             o0[i, j] = 0
             o1[i, j] = 0
@@ -431,12 +448,14 @@ def _render_env(
     layers: NDArray[np.uint8],
     layer_step_m: float,
     cov_step_m: float,
+    half_m: float,
     res: float,
     out: NDArray[np.uint8],
 ) -> None:
     """Render env ``e`` into ``out[m]`` (see :func:`render_batch`)."""
     map_h = cov.shape[1] * res
     p = out.shape[2]
+    lo, hi = footprint_crop_range(p, layer_step_m, half_m)
     lay = layers[env_tile[e]]
     grid = cov[e]
     for d in range(poses.shape[1]):
@@ -445,7 +464,7 @@ def _render_env(
         c = math.cos(poses[e, d, 2])
         s = math.sin(poses[e, d, 2])
         frame = _crop_frame(x, y, c, s, layer_step_m, res, map_h, p)
-        _crop_layers(lay, frame, out[m, 4 * d], out[m, 4 * d + 1], out[m, 4 * d + 2])
+        _crop_layers(lay, frame, out[m, 4 * d], out[m, 4 * d + 1], out[m, 4 * d + 2], lo, hi)
         frame = _crop_frame(x, y, c, s, cov_step_m, res, map_h, p)
         _crop_coverage(grid, frame, out[m, 4 * d + 3])
 
@@ -459,6 +478,7 @@ def render_batch(
     layers: NDArray[np.uint8],
     layer_step_m: float,
     cov_step_m: float,
+    half_m: float,
     res: float,
     out: NDArray[np.uint8],
 ) -> None:
@@ -478,15 +498,18 @@ def render_batch(
         env_idx: ``(M,)`` int64 envs to render.
         cov: ``(E, H, W)`` uint8 coverage grids.
         env_tile: ``(E,)`` tile index of each env.
-        layers: ``(T, H, W, 3)`` uint8 DEM, infra, flood/damage per tile.
+        layers: ``(T, H, W, 4)`` uint8 DEM, infra, flood/damage and flood only per tile.
         layer_step_m: Metres per crop pixel of the layer channels.
         cov_step_m: Metres per crop pixel of the coverage channel.
+        half_m: Half the camera footprint, metres: crop pixels farther ahead, behind or aside
+            take the flood-only layer in the flood/damage channel
+            (:func:`footprint_crop_range`).
         res: Cell size of the grids, metres.
         out: ``(M, 4N, P, P)`` uint8, written.
     """
     for m in range(env_idx.shape[0]):
-        _render_env(env_idx[m], m, poses, cov, env_tile, layers, layer_step_m, cov_step_m, res,
-                    out)
+        _render_env(env_idx[m], m, poses, cov, env_tile, layers, layer_step_m, cov_step_m, half_m,
+                    res, out)
 
 
 @njit(cache=True)
@@ -522,7 +545,8 @@ def step_render_batch(
     for e in range(poses.shape[0]):
         _step_env(e, poses, actions, cov, env_tile, targets, t_phys, traj, sep_stats, gains, crash,
                   n_phys_max, action_repeat, speed, yaw_rate, dt, half_m, res, min_sep)
-        _render_env(e, e, poses, cov, env_tile, layers, layer_step_m, cov_step_m, res, out)
+        _render_env(e, e, poses, cov, env_tile, layers, layer_step_m, cov_step_m, half_m, res,
+                    out)
 
 
 def target_codes(

@@ -54,7 +54,7 @@ def tiny_params() -> Params:
         ppo=Ppo(n_steps=32, batch_size=64, n_epochs=1),
         train=Train(total_timesteps=128, n_envs=4, eval_every_steps=128,
                     checkpoint_every_steps=128, eval_seeds=1, progress_bar=False,
-                    torch_threads=1, device="cpu"),
+                    torch_threads=1, device="cpu", val_augment=False),
         evaluate=Evaluate(n_seeds=2),
         figures=Figures(n_spawn_samples=3, dpi=40),
         baselines=dataclasses.replace(params.baselines, methods=["prior_lawnmower",

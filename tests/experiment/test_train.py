@@ -18,6 +18,7 @@ from floodrl.experiment.train import (
     is_better,
     train_agent,
     training_tile_list,
+    validation_tiles,
 )
 from floodrl.planners.lawnmower import LawnmowerPlanner
 from floodrl.sim.fixtures import make_tile
@@ -33,7 +34,8 @@ def tiny_params(**train: object) -> Params:
         ppo=Ppo(n_steps=32, batch_size=64, n_epochs=1, lr_schedule="linear"),
         train=Train(**{"total_timesteps": 256, "n_envs": 4, "eval_every_steps": 128,
                        "checkpoint_every_steps": 128, "eval_seeds": 1, "progress_bar": False,
-                       "torch_threads": 1, "device": "cpu", **train}),  # type: ignore[arg-type]
+                       "torch_threads": 1, "device": "cpu", "val_augment": False,
+                       **train}),  # type: ignore[arg-type]
     )
 
 
@@ -102,14 +104,29 @@ def test_an_interrupted_run_resumes_from_its_checkpoint(tmp_path: Path,
 def test_damaged_tiles_are_drawn_more_often(tiles: tuple[list, list]) -> None:  # type: ignore[type-arg]
     village, empty = tiles[1]
     params = tiny_params(damaged_tile_repeat=3)
-    drawn = training_tile_list([village, empty], params)
+    drawn = training_tile_list([village, empty], dataclasses.replace(
+        params, train=dataclasses.replace(params.train, augment="none")))
     assert drawn.count(village) == 3 and drawn.count(empty) == 1
-    assert training_tile_list([village, empty], tiny_params()) == [village, empty]
+    augmented = training_tile_list([village, empty], params)
+    assert len(augmented) == 8 * 3 + 8 and len({t.tile_id for t in augmented}) == 16
+    assert len(validation_tiles([village, empty], tiny_params())) == 2
+    assert len(validation_tiles([village, empty], tiny_params(val_augment=True))) == 16
 
 
 def test_linear_schedule() -> None:
     schedule = LinearSchedule(1e-3)
     assert schedule(1.0) == 1e-3 and schedule(0.5) == 5e-4 and schedule(-0.1) == 0.0
+
+
+@pytest.mark.slow
+def test_training_behind_the_policy_shield(tmp_path: Path, tiles: tuple[list, list]) -> None:
+    params = tiny_params(total_timesteps=128, eval_every_steps=128, shield="policy")
+    params = dataclasses.replace(params, fleet=dataclasses.replace(params.fleet,
+                                                                   safety_shield=True))
+    result = train_agent(*tiles, params, tmp_path / "agent.zip", tmp_path / "ckpt")
+    assert result.num_timesteps == 128
+    assert result.history[-1]["crash_rate"] == 0.0  # validation flies the env's shield
+    assert load_agent(tmp_path / "agent.zip").policy.action_shield is None  # not saved
 
 
 def test_is_better_prefers_safe_then_discovering() -> None:
@@ -121,6 +138,11 @@ def test_is_better_prefers_safe_then_discovering() -> None:
     assert is_better({**risky, "crash_rate": 0.25}, risky, 0.05)
     no_targets = {"crash_rate": 0.0, "discovery": float("nan"), "coverage": 0.7}
     assert is_better(no_targets, {**no_targets, "coverage": 0.6}, 0.05)
+    # Discovery bought with coverage below the floor does not count.
+    narrow = {"crash_rate": 0.0, "discovery": 0.9, "coverage": 0.55}
+    assert not is_better(narrow, safe, 0.05, min_coverage=0.58)
+    assert is_better(narrow, safe, 0.05)
+    assert is_better({**narrow, "coverage": 0.57}, narrow, 0.05, min_coverage=0.58)
 
 
 def test_params_out_of_range_are_refused() -> None:
@@ -138,6 +160,8 @@ def test_params_out_of_range_are_refused() -> None:
         from_dict(Train, {"device": "tpu"}, "train")
     with pytest.raises(ConfigError, match="ppo.lr_schedule"):
         from_dict(Ppo, {"lr_schedule": "cosine"}, "ppo")
+    with pytest.raises(ConfigError, match="train.shield"):
+        from_dict(Train, {"shield": "sometimes"}, "train")
     with pytest.raises(ConfigError, match="train.damaged_tile_repeat"):
         from_dict(Train, {"damaged_tile_repeat": 0}, "train")
 

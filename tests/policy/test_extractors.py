@@ -150,3 +150,25 @@ def test_ppo_policy_heads_read_the_fused_features(arch: str) -> None:
     th.testing.assert_close(values, values_fwd)
     if arch == "fast":
         model.learn(16)  # a rollout and an update through the uint8 path
+
+
+class _AlwaysStraight:
+    """A stand-in shield that replaces every proposal by 'straight' (1)."""
+
+    def filter(self, vector, actions):  # type: ignore[no-untyped-def]
+        return np.ones_like(actions), np.ones(len(actions), bool)
+
+
+def test_a_policy_shield_returns_the_flown_actions_and_their_log_probs() -> None:
+    model = PPO(FleetPolicy, DummyVecEnv([_ToyFleetEnv]), n_steps=8, batch_size=8,
+                policy_kwargs=policy_kwargs("fast"), device="cpu")
+    policy = model.policy
+    obs = {k: th.as_tensor(v[None]) for k, v in _ToyFleetEnv.observation_space.sample().items()}
+    policy.action_shield = _AlwaysStraight()
+    with th.no_grad():
+        actions, _, log_prob = policy(obs)
+        expected = policy.get_distribution(obs).log_prob(th.ones(1, 3, dtype=th.int64))
+    assert actions.tolist() == [[1, 1, 1]]
+    th.testing.assert_close(log_prob, expected)
+    model.learn(16)  # rollouts store the shielded actions
+    assert (model.rollout_buffer.actions == 1).all()

@@ -12,7 +12,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
-from floodrl.config import ConfigError, Fleet, Reward, Sensor
+from floodrl.config import ConfigError, Fleet, Observation, Reward, Sensor
 from floodrl.sim import ENV_ID, FleetCoverageEnv, make_tile
 from floodrl.sim.env import FLOOD_VALUE, flood_damage_layer
 from floodrl.tile import Tile
@@ -253,6 +253,23 @@ def test_flood_damage_channel_values() -> None:
     flood = np.array([[0, 1, 0, 1, 0]], np.uint8)
     damage = np.array([[0, 0, 1, 2, 3]], np.uint8)
     assert flood_damage_layer(flood, damage).tolist() == [[0, FLOOD_VALUE, 128, 192, 255]]
+
+
+def test_wide_layer_window_hides_damage_outside_the_footprint() -> None:
+    # All damaged and flooded: an 800 m window shows 255 (destroyed) only in the 192 m centre.
+    tile = make_tile("empty", seed=0)
+    tile = dataclasses.replace(tile, damage=np.full(tile.shape, 3, np.uint8),
+                               flood=np.ones(tile.shape, np.uint8))
+    env = FleetCoverageEnv([tile], fleet=Fleet(n_drones=1),
+                           observation=Observation(layer_window_m=800.0))
+    obs, _ = env.reset(seed=0, options={"poses": np.array([[500.0, 500.0, 0.3]])})
+    flood_damage = obs["image"][2]  # 96 px over 800 m
+    lo, hi = 48 - 12, 48 + 11  # 192 m / (800 m / 96 px) = 23 px, centred
+    inner = np.zeros_like(flood_damage, bool)
+    inner[lo:hi + 1, lo:hi + 1] = True
+    assert (flood_damage[inner] == 255).all()
+    assert set(np.unique(flood_damage[~inner])) <= {0, FLOOD_VALUE}  # 0 off the map
+    _raises_one_line("layer_window_m", lambda: Observation(layer_window_m=0.0))
 
 
 # ---- determinism, metrics, render ----------------------------------------------------------

@@ -64,7 +64,7 @@ def test_incremental_stamping_equals_full_stamps() -> None:
 
 def test_render_nearest_sampling() -> None:
     # Heading north with the drone on a cell corner: the crop is a plain window of the grid.
-    layers = np.zeros((1, H, W, 3), np.uint8)
+    layers = np.zeros((1, H, W, 4), np.uint8)
     grid = np.arange(H * W, dtype=np.int64).reshape(H, W)
     layers[0, :, :, 0] = grid % 251
     layers[0, :, :, 1] = grid // W % 256
@@ -72,11 +72,31 @@ def test_render_nearest_sampling() -> None:
     poses = np.array([[[200.0, 200.0, math.pi / 2]]])
     out = np.zeros((1, 4, 16, 16), np.uint8)
     kernels.render_batch(poses, np.array([0], np.int64), cov, np.zeros(1, np.int64), layers,
-                         2.0, 2.0, RES, out)
+                         2.0, 2.0, 16.0, RES, out)
     # Row 0 of the crop is 15 m ahead: grid row (400 - 215) / 2 = 92; column 0 is 15 m left.
     np.testing.assert_array_equal(out[0, 0], layers[0, 92:108, 92:108, 0])
     np.testing.assert_array_equal(out[0, 1], layers[0, 92:108, 92:108, 1])
     assert (out[0, 3] == 0).all()
+
+
+def test_wide_layer_window_shows_damage_only_inside_the_footprint() -> None:
+    # A 64 m window around a 32 m footprint: the flood/damage channel reads layer 2 (damage)
+    # in the central 16 x 16 pixels and layer 3 (flood only) in the ring around them.
+    layers = np.zeros((1, H, W, 4), np.uint8)
+    layers[0, :, :, 2] = 200
+    layers[0, :, :, 3] = 85
+    cov = np.zeros((1, H, W), np.uint8)
+    poses = np.array([[[200.0, 200.0, 0.7]]])
+    out = np.zeros((1, 4, 32, 32), np.uint8)
+    kernels.render_batch(poses, np.array([0], np.int64), cov, np.zeros(1, np.int64), layers,
+                         2.0, 2.0, 16.0, RES, out)
+    assert kernels.footprint_crop_range(32, 2.0, 16.0) == (8, 23)
+    inner = np.zeros((32, 32), bool)
+    inner[8:24, 8:24] = True
+    assert (out[0, 2][inner] == 200).all()
+    assert (out[0, 2][~inner] == 85).all()
+    # The paper's window (the footprint itself) is damage everywhere.
+    assert kernels.footprint_crop_range(96, 2.0, 96.0) == (0, 95)
 
 
 def test_target_codes() -> None:
