@@ -62,9 +62,10 @@ observation:
   coverage_window_m: 500.0
   layer_window_m: 800.0          # not in the paper (null = the 192 m camera footprint): DEM, OSM and
                                  #   flood extent over 800 m, damage grades only inside the footprint
-reward:                          # paper values in floodrl.config.Reward; flood/damaged/destroyed
-  pixel: 0.0001                  #   tuned on the val tiles (paper: 0.02 / 0.05 / 0.10, whose flood
-  flood: 0.002                   #   term outweighed damage 30:1 on flooded tiles)
+reward:                          # paper values in floodrl.config.Reward; tuned on the val tiles:
+  pixel: 0.0015                  #   paper 1e-4 (the agent then gave up 8 points of coverage)
+  flood: 0.002                   #   paper 0.02, 0.05, 0.10: the flood term outweighed damage
+  damaged: 0.1                   #   30:1 on flooded tiles
   damaged: 0.1
   destroyed: 0.15
   survival: 0.01
