@@ -66,7 +66,6 @@ reward:                          # paper values in floodrl.config.Reward; tuned 
   pixel: 0.0015                  #   paper 1e-4 (the agent then gave up 8 points of coverage)
   flood: 0.002                   #   paper 0.02, 0.05, 0.10: the flood term outweighed damage
   damaged: 0.1                   #   30:1 on flooded tiles
-  damaged: 0.1
   destroyed: 0.15
   survival: 0.01
   time: 0.005
