@@ -140,14 +140,14 @@ hpo:                             # multi-objective search (paper 4.1-4.2, 5.1): 
   study: floodrl-moo             # Optuna study name; a new search configuration needs a new name
   storage: null                  # null = sqlite:///hpo/optuna.db; postgresql://... lets workers join
   n_trials: 20                   # completed trials the study should hold (all workers together)
-  timesteps: 60000               # training decisions per trial (about 3 min with policy.arch fast)
+  timesteps: 50000               # training decisions per trial (about 3 min with policy.arch fast)
   eval_every_steps: 20000        # validation within a trial (val tiles, test spawn); best kept
   eval_seeds: 2                  # episodes per val tile per validation of a trial
   seed: 0                        # TPE sampler seed
   n_startup_trials: 8            # random trials before TPE models the front
-  candidates: 4                  # Pareto-front trials retrained with fresh seeds and tested (Fig. 4)
+  candidates: 3                  # Pareto-front trials retrained with fresh seeds and tested (Fig. 4)
   retrain_seed: 1000             # candidate k trains with seed retrain_seed + k
-  retrain_timesteps: null        # null = train.total_timesteps
+  retrain_timesteps: 120000      # null = train.total_timesteps
   heartbeat_interval_s: 60       # running trials record a heartbeat this often
   grace_period_s: 180            # no heartbeat for this long: the trial is failed and retried
   max_retry: 2                   # retries of a trial whose worker died
