@@ -59,6 +59,10 @@ stages:
       - pipeline/train.py
       - floodrl/experiment/train.py
       - floodrl/experiment/augment.py
+      - floodrl/experiment/imitation.py
+      - floodrl/experiment/baselines.py
+      - floodrl/experiment/prior_model.py
+      - floodrl/planners/greedy.py
       - floodrl/experiment/evaluate.py
       - floodrl/experiment/common.py
       - floodrl/experiment/tracking.py
@@ -90,6 +94,9 @@ stages:
       - policy
       - ppo
       - train
+      - baselines.seed             # the imitation teacher (train.imitation: greedy)
+      - baselines.prior
+      - baselines.greedy
     outs:
       - models/agent.zip
       - models/checkpoints:

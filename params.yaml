@@ -95,7 +95,7 @@ profiles:                        # what a profile sets on top of policy/ppo/trai
 policy:
   arch: fast                     # paper (late fusion on 96x96, sec. 3.5) | fast (same on 32x32)
 ppo:                             # stable_baselines3.PPO arguments (tuned on the val tiles)
-  learning_rate: 0.0005
+  learning_rate: 0.00015         # low: PPO fine-tunes the cloned planner (5e-4 undid the clone)
   lr_schedule: linear            # constant | linear (learning_rate -> 0 at the last step)
   n_steps: 64                    # decisions per env per rollout
   batch_size: 256
@@ -109,13 +109,17 @@ ppo:                             # stable_baselines3.PPO arguments (tuned on the
   target_kl: null
   normalize_reward: true         # VecNormalize(norm_obs=False): rewards scaled by the return's std
 train:
-  total_timesteps: 240000        # decisions, summed over envs (~12 min on 2 CPU cores)
+  total_timesteps: 160000        # decisions, summed over envs (~7 min of PPO on 2 CPU cores)
   n_envs: 16                     # envs stepped in one process (BatchedFleetVecEnv)
   damaged_tile_repeat: 4         # tiles with targets drawn 4x as often (most tiles are empty)
   augment: dihedral              # dihedral (8 rotations/reflections of every train tile) | none
   val_augment: true              # validate on the 8 variants of each val tile (test: never)
   seed: 0
   shield: none                   # shield in training: none | policy (flown = learned) | env
+  imitation: greedy              # clone the greedy planner before PPO (not in the paper) | none
+  imitation_episodes: 240        # teacher episodes on the training tiles (training spawn)
+  imitation_epochs: 8
+  imitation_lr: 0.001
   torch_threads: 0               # 0 = one per core (OpenMP waits passively, see floodrl.experiment)
   device: auto                   # auto (CUDA when present) | cpu | cuda
   eval_every_steps: 20000        # validation on the val tiles (test spawn); best model kept
@@ -148,6 +152,7 @@ hpo:                             # multi-objective search (paper 4.1-4.2, 5.1): 
   candidates: 3                  # Pareto-front trials retrained with fresh seeds and tested (Fig. 4)
   retrain_seed: 1000             # candidate k trains with seed retrain_seed + k
   retrain_timesteps: 120000      # null = train.total_timesteps
+  imitation: none                # trials from scratch (the paper's search) | greedy (+3 min a trial)
   heartbeat_interval_s: 60       # running trials record a heartbeat this often
   grace_period_s: 180            # no heartbeat for this long: the trial is failed and retried
   max_retry: 2                   # retries of a trial whose worker died

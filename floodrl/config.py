@@ -574,6 +574,12 @@ class Train:
             probability no update touches; the shield then overrides ~50 % of its greedy
             actions). ``env``: the training environments shield the actions and PPO learns from
             its proposals (measured: it leans on the shield, coverage fell to 30-50 %).
+        imitation: ``greedy``: before PPO, clone the greedy planner's decisions on the training
+            tiles (:mod:`floodrl.experiment.imitation`; its prior map is fitted on the training
+            tiles); ``none``: PPO from a random policy (the paper).
+        imitation_episodes: Teacher episodes recorded (training spawn, training tiles).
+        imitation_epochs: Passes of behaviour cloning over them.
+        imitation_lr: Adam step size of the behaviour cloning.
         torch_threads: Threads torch may use; 0 = one per CPU core.
         device: ``auto`` (CUDA when present), ``cpu`` or ``cuda``.
         eval_every_steps: Validation every this many decisions; the best model is kept.
@@ -595,6 +601,10 @@ class Train:
     val_augment: bool = True
     seed: int = 0
     shield: str = "none"
+    imitation: str = "none"
+    imitation_episodes: int = 160
+    imitation_epochs: int = 4
+    imitation_lr: float = 1e-3
     torch_threads: int = 0
     device: str = "auto"
     eval_every_steps: int = 20_000
@@ -610,6 +620,11 @@ class Train:
         _require(self.damaged_tile_repeat >= 1, "train.damaged_tile_repeat", "must be >= 1")
         _require(self.shield in ("policy", "env", "none"), "train.shield",
                  f"unknown shield mode {self.shield!r}; expected policy, env or none")
+        _require(self.imitation in ("none", "greedy"), "train.imitation",
+                 f"unknown teacher {self.imitation!r}; expected none or greedy")
+        _require(self.imitation_episodes >= 1, "train.imitation_episodes", "must be >= 1")
+        _require(self.imitation_epochs >= 0, "train.imitation_epochs", "must be >= 0")
+        _require(self.imitation_lr > 0, "train.imitation_lr", "must be > 0")
         _require(self.augment in ("none", "dihedral"), "train.augment",
                  f"unknown augmentation {self.augment!r}; expected none or dihedral")
         _require(self.torch_threads >= 0, "train.torch_threads", "must be >= 0")
@@ -944,6 +959,9 @@ class Hpo:
         retrain_seed: First training seed of the retrained candidates (fresh: not ``train.seed``).
         retrain_timesteps: Training decisions of a retrained candidate; None =
             ``train.total_timesteps``.
+        imitation: ``train.imitation`` of the trials and retrained candidates: ``none`` (the
+            paper's search, PPO from scratch) or ``greedy`` (each clones the planner first,
+            about 3 min more per trial on 2 cores).
         heartbeat_interval_s: A running trial records a heartbeat this often (seconds).
         grace_period_s: A running trial without a heartbeat for this long is failed and
             retried (its worker died).
@@ -964,6 +982,7 @@ class Hpo:
     candidates: int = 4
     retrain_seed: int = 1_000
     retrain_timesteps: int | None = None
+    imitation: str = "none"
     heartbeat_interval_s: int = 60
     grace_period_s: int = 180
     max_retry: int = 2
@@ -979,6 +998,8 @@ class Hpo:
         _require(self.max_retry >= 0, "hpo.max_retry", "must be >= 0")
         _require(self.retrain_timesteps is None or self.retrain_timesteps >= 1,
                  "hpo.retrain_timesteps", "must be >= 1 or null")
+        _require(self.imitation in ("none", "greedy"), "hpo.imitation",
+                 f"unknown teacher {self.imitation!r}; expected none or greedy")
         _require(self.grace_period_s > self.heartbeat_interval_s, "hpo.grace_period_s",
                  "must be longer than hpo.heartbeat_interval_s")
         targets: dict[str, Any] = {"ppo": Ppo(), "reward": Reward()}

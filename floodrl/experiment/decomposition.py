@@ -97,7 +97,10 @@ def decompose(episodes: pd.DataFrame, method: str = "agent", reference: str = "l
     for name in (method, reference):
         if name not in present:
             raise ValueError(f"episodes table: no episodes of method {name!r}")
+    # Cross-tile discovery is defined on tiles without targets too; the identity gain = path
+    # fit + adaptation holds on one set of episodes, those with targets on their own tile.
     frame = _with_adaptation(episodes)
+    frame = frame[np.isfinite(frame["discovery"].to_numpy(np.float64))]
     out: dict[str, dict[str, Any]] = {}
     for name in (method, *[r for r in references if r in present and r != method]):
         parts = {

@@ -351,8 +351,17 @@ def trial_params(params: Params, config: TrialConfig, hpo: Hpo) -> Params:
     every = min(hpo.eval_every_steps, hpo.timesteps)
     train = dataclasses.replace(sampled.train, total_timesteps=hpo.timesteps,
                                 eval_every_steps=every, eval_seeds=hpo.eval_seeds,
-                                checkpoint_every_steps=every)
+                                checkpoint_every_steps=every, imitation=hpo.imitation)
     return dataclasses.replace(sampled, train=train)
+
+
+def _teacher(params: Params, train_tiles: Sequence[Tile],
+             val_tiles: Sequence[Tile]) -> Any:
+    """The imitation teacher of a trial or candidate (fitted only if it is used)."""
+    from floodrl.experiment.train import LazyTeacher
+
+    return (LazyTeacher(params, train_tiles, val_tiles)
+            if params.train.imitation != "none" else None)
 
 
 def ppo_train_and_validate(train_tiles: Sequence[Tile],
@@ -367,7 +376,8 @@ def ppo_train_and_validate(train_tiles: Sequence[Tile],
         from floodrl.experiment.train import train_agent
 
         result = train_agent(train_tiles, val_tiles, params, work_dir / "model.zip",
-                             work_dir / "checkpoints")
+                             work_dir / "checkpoints",
+                             teacher=_teacher(params, train_tiles, val_tiles))
         return {**result.best, "steps_per_s": result.steps_per_s,
                 "train_wall_s": result.wall_s}
 
@@ -675,7 +685,8 @@ def run_selection(params: Params, root: Path, hpo: Hpo, study: optuna.Study,
         sampled = apply_config(params, config)
         seed = hpo.retrain_seed + k
         cand = dataclasses.replace(sampled, train=dataclasses.replace(
-            sampled.train, seed=seed, total_timesteps=timesteps))
+            sampled.train, seed=seed, total_timesteps=timesteps, imitation=hpo.imitation))
+        teacher = _teacher(cand, train_tiles, val_tiles)
         folder = work / f"candidate-{trial.number}-seed{seed}"
         if parent is not None:
             with mlflow.start_run(experiment_id=parent[1], run_name=f"candidate-{trial.number}",
@@ -685,11 +696,11 @@ def run_selection(params: Params, root: Path, hpo: Hpo, study: optuna.Study,
                 mlflow.log_params({"trial_number": trial.number, "train.seed": seed,
                                    "train.total_timesteps": timesteps, **flat_config(config)})
                 result = train_agent(train_tiles, val_tiles, cand, folder / "model.zip",
-                                     folder / "checkpoints")
+                                     folder / "checkpoints", teacher=teacher)
                 log_metrics({f"best_val_{k2}": v for k2, v in result.best.items()})
         else:
             result = train_agent(train_tiles, val_tiles, cand, folder / "model.zip",
-                                 folder / "checkpoints")
+                                 folder / "checkpoints", teacher=teacher)
         entries.append({"method": candidate_method(trial.number), "trial": trial.number,
                         "seed": seed, "timesteps": timesteps, "model": folder / "model.zip",
                         "config": config,

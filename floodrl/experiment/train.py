@@ -113,10 +113,12 @@ def tiles_digest(tiles: Sequence[Tile]) -> str:
 
 
 def training_config(params: Params) -> dict[str, Any]:
-    """The sections that determine a training run (what the fingerprint and MLflow log)."""
-    return {name: asdict(getattr(params, name)) for name in
-            ("fleet", "sensor", "observation", "reward", "spawn", "policy", "ppo", "train")} | {
-        "profile": params.profile}
+    """The sections that determine a training run (what the fingerprint and MLflow log); the
+    ``baselines`` section too when the run clones a planner."""
+    names = ["fleet", "sensor", "observation", "reward", "spawn", "policy", "ppo", "train"]
+    if params.train.imitation != "none":
+        names.append("baselines")
+    return {name: asdict(getattr(params, name)) for name in names} | {"profile": params.profile}
 
 
 def fingerprint(params: Params, train_tiles: Sequence[Tile], val_tiles: Sequence[Tile]) -> str:
@@ -212,6 +214,12 @@ class _TrainingCallback(BaseCallback):
                         disable=not self.params.train.progress_bar)
         self.t0 = time.monotonic()
         self.steps0 = self.num_timesteps
+        if self.num_timesteps == 0 and self.state.get("imitation") and not self.state["history"]:
+            # The cloned policy before any PPO update competes for the best model too.
+            row = self._validate()
+            self.save_checkpoint()
+            if self.on_validation is not None:
+                self.on_validation(row)
 
     def _on_step(self) -> bool:
         infos = self.locals.get("infos", [])
@@ -344,7 +352,8 @@ def make_training_env(tiles: Sequence[Tile], params: Params, seed: int) -> VecEn
 def train_agent(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params: Params,
                 model_path: Path, checkpoint_dir: Path,
                 baseline: Predictor | Callable[[Sequence[Any]], Predictor] | None = None,
-                on_validation: Callable[[dict[str, float]], None] | None = None
+                on_validation: Callable[[dict[str, float]], None] | None = None,
+                teacher: Callable[[Sequence[Any]], Any] | None = None
                 ) -> TrainResult:
     """Train (or resume training) the fleet policy.
 
@@ -356,12 +365,15 @@ def train_agent(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params: 
         checkpoint_dir: Resumable checkpoints; kept between runs.
         baseline: A controller (or factory) validated once for reference (the Lawnmower).
         on_validation: Called with every validation row.
+        teacher: Controller factory cloned before PPO when ``train.imitation`` is not
+            ``none`` (fresh runs only; a resumed run has its cloned start in the checkpoint).
 
     Returns:
         The :class:`TrainResult`; the MLflow run, if one is active, received the curves.
 
     Raises:
-        ValueError: Without training or validation tiles.
+        ValueError: Without training or validation tiles, or without a teacher when
+            ``train.imitation`` asks for one.
     """
     if not train_tiles:
         raise ValueError("train: no training tiles")
@@ -396,6 +408,8 @@ def train_agent(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params: 
         state = {"fingerprint": fp, "num_timesteps": 0, "history": [], "best": None,
                  "next_eval": cfg.eval_every_steps, "next_checkpoint": cfg.checkpoint_every_steps,
                  "baseline": None, "wall_s_before": 0.0}
+        if cfg.imitation != "none":
+            state["imitation"] = _imitate(model, train_tiles, params, teacher)
     model.set_logger(Logger(None, [MlflowWriter()]))
     if params.fleet.safety_shield and cfg.shield == "policy":
         from floodrl.sim.shield import SafetyShield
@@ -443,6 +457,60 @@ def train_agent(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params: 
                        baseline=dict(state.get("baseline") or {}))
 
 
+def _imitate(model: PPO, train_tiles: Sequence[Tile], params: Params,
+             teacher: Callable[[Sequence[Any]], Any] | None) -> dict[str, Any]:
+    """Behaviour-clone ``teacher`` into ``model.policy`` (``train.imitation``)."""
+    from floodrl.experiment.imitation import clone_behaviour, collect_demonstrations
+
+    cfg = params.train
+    if teacher is None:
+        raise ValueError(f"train.imitation={cfg.imitation!r}: no teacher was given")
+    # Damaged tiles weighted as in PPO, but not augmented: the teacher's prior map is
+    # computed once per distinct tile.
+    tiles = training_tile_list(train_tiles, dataclasses.replace(
+        params, train=dataclasses.replace(cfg, augment="none")))
+    demos = collect_demonstrations(tiles, teacher, cfg.imitation_episodes, params, cfg.seed,
+                                   cfg.n_envs)
+    started = time.perf_counter()
+
+    def show(epoch: int, loss: float, accuracy: float) -> None:
+        log_metrics({"imitation/loss": loss, "imitation/accuracy": accuracy}, step=epoch)
+        print(f"imitation: epoch {epoch} loss {loss:.3f} accuracy {accuracy:.3f}",
+              file=sys.stderr, flush=True)
+
+    history = clone_behaviour(model.policy, demos, cfg.imitation_epochs,
+                              params.ppo.batch_size, cfg.imitation_lr, cfg.seed, show)
+    report = {"teacher": cfg.imitation, "decisions": len(demos), "episodes": demos.episodes,
+              "record_s": round(demos.seconds, 1),
+              "clone_s": round(time.perf_counter() - started, 1), "history": history}
+    log_metrics({"imitation/record_s": demos.seconds, "imitation/decisions": float(len(demos))})
+    return report
+
+
+class LazyTeacher:
+    """A teacher factory that fits the teacher only when called."""
+
+    def __init__(self, params: Params, train_tiles: Sequence[Tile],
+                 val_tiles: Sequence[Tile]) -> None:
+        self.args = (params, train_tiles, val_tiles)
+
+    def __call__(self, bank: Sequence[Any]) -> Any:
+        factory = imitation_teacher(*self.args)
+        assert factory is not None
+        return factory(bank)
+
+
+def imitation_teacher(params: Params, train_tiles: Sequence[Tile],
+                      val_tiles: Sequence[Tile]) -> Callable[[Sequence[Any]], Any] | None:
+    """The controller factory ``train.imitation`` names, fitted on the training tiles."""
+    if params.train.imitation == "none":
+        return None
+    from floodrl.experiment.baselines import GREEDY, baseline_methods, fit_baselines
+
+    artifacts = fit_baselines(train_tiles, val_tiles, params, methods=[GREEDY])
+    return baseline_methods(artifacts, params, [GREEDY])[GREEDY]
+
+
 def run_train(params: Params, root: Path) -> dict[str, Any]:
     """Stage ``train``: PPO on the training tiles, the best model on the validation tiles.
 
@@ -465,9 +533,13 @@ def run_train(params: Params, root: Path) -> dict[str, Any]:
     with stage_run("train", logged, root, params.data.scenario,
                    record=root / common.RUNS_DIR / "train.json"):
         mlflow.log_params({"n_train_tiles": len(train_tiles), "n_val_tiles": len(val_tiles)})
+        # Fitted only if a fresh run clones it; a resumed run has the clone in its checkpoint.
+        teacher = (LazyTeacher(params, train_tiles, val_tiles)
+                   if params.train.imitation != "none" else None)
         result = train_agent(train_tiles, val_tiles, params, root / common.MODEL,
                              root / common.CHECKPOINTS,
-                             baseline=common.lawnmower_factory(params, val_tiles[0].size_m[1]))
+                             baseline=common.lawnmower_factory(params, val_tiles[0].size_m[1]),
+                             teacher=teacher)
         common.write_csv(pd.DataFrame(result.history), root / common.TRAIN_HISTORY)
         best = {k: v for k, v in result.best.items() if k not in ("step", "wall_s")}
         metrics = {

@@ -41,10 +41,12 @@ def test_gain_splits_exactly_into_path_fit_and_adaptation() -> None:
 
 def test_tiles_without_targets_are_left_out() -> None:
     frame = pd.DataFrame(
-        _rows("lawnmower", [0.5, 0.5, math.nan, math.nan], [0.5, 0.5, math.nan, math.nan])
-        + _rows("agent", [0.7, 0.7, math.nan, math.nan], [0.5, 0.5, math.nan, math.nan]))
+        _rows("lawnmower", [0.5, 0.5, math.nan, math.nan], [0.5, 0.5, 0.6, 0.6])
+        + _rows("agent", [0.7, 0.7, math.nan, math.nan], [0.5, 0.5, 0.9, 0.9]))
     out = decompose(frame)
     assert out["agent/gain"]["n_tiles"] == 1
+    assert out["agent/path_fit"]["n_tiles"] == 1  # tile b has no targets of its own
+    assert out["agent/path_fit"]["mean"] == pytest.approx(0.0)
     assert math.isnan(out["agent/gain"]["ci95_tile"])
     assert "n/a" in markdown_table(out)
 

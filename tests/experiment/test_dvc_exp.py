@@ -47,7 +47,8 @@ def _tiny_params(path: Path) -> None:
     params["ppo"].update(n_steps=16, batch_size=32, n_epochs=1)
     params["train"].update(total_timesteps=128, n_envs=4, eval_every_steps=64,
                            checkpoint_every_steps=64, eval_seeds=1, progress_bar=False,
-                           device="cpu", val_augment=False)
+                           device="cpu", val_augment=False, imitation_episodes=4,
+                           imitation_epochs=1)
     params["evaluate"]["n_seeds"] = 2
     params["figures"].update(n_spawn_samples=2, dpi=30)
     path.write_text(yaml.safe_dump(params, sort_keys=False))

@@ -1,0 +1,171 @@
+"""Behaviour cloning of a planner before PPO (``train.imitation``; not in the paper).
+
+PPO from scratch on a handful of damaged training tiles learns a policy whose validation gain
+over the Lawnmower does not carry to other tiles (measured: +7 discovery points on the
+validation tiles, −2 on the test tiles). The greedy planner (:mod:`floodrl.planners.greedy`)
+beats the Lawnmower on every tile, but it reads a prior map of the whole tile, which the agent
+never sees. Cloning it gives PPO a starting policy that already sweeps and heads for likely
+damage from what the egocentric crops show; PPO then improves on it with its own reward.
+
+The demonstrations are the teacher's flights on the *training* tiles with the training spawn,
+recorded as the agent would observe them (uint8 crops and the kinematic vector) with the
+teacher's joint actions. :func:`clone_behaviour` maximises the policy's log-likelihood of those
+actions (cross-entropy over each drone's three actions).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch as th
+from numpy.typing import NDArray
+
+from floodrl.config import Params
+from floodrl.tile import Tile
+
+log = logging.getLogger(__name__)
+
+Teacher = Callable[[Sequence[Any]], Any]
+
+
+@dataclass
+class Demonstrations:
+    """Observations and the teacher's actions.
+
+    Attributes:
+        image: ``(M, 4N, P, P)`` uint8 egocentric crops.
+        vector: ``(M, 4N)`` float32 kinematic vectors.
+        actions: ``(M, N)`` int64 joint actions (0 left, 1 straight, 2 right).
+        episodes: Number of episodes recorded.
+        seconds: Wall time of the recording.
+    """
+
+    image: NDArray[np.uint8]
+    vector: NDArray[np.float32]
+    actions: NDArray[np.int64]
+    episodes: int
+    seconds: float
+
+    def __len__(self) -> int:
+        return int(self.actions.shape[0])
+
+
+def collect_demonstrations(tiles: Sequence[Tile], teacher: Teacher, n_episodes: int,
+                           params: Params, seed: int, n_envs: int = 16) -> Demonstrations:
+    """Fly ``teacher`` for ``n_episodes`` episodes on ``tiles`` (drawn uniformly, with
+    ``spawn.train`` spawns) and record every decision.
+
+    Args:
+        tiles: Tiles to draw from (the training split; repeat a tile to weight it).
+        teacher: A factory taking the bank of environments and returning a controller with
+            SB3's batched ``predict`` (e.g. a factory of
+            :func:`floodrl.experiment.baselines.baseline_methods`).
+        n_episodes: Episodes to record (rounded up to a multiple of the bank size).
+        params: Environment sections (``fleet``, ``sensor``, ``observation``, ``reward``,
+            ``spawn``).
+        seed: Seed of the tile draws and spawns.
+        n_envs: Environments flown side by side.
+
+    Returns:
+        The demonstrations.
+
+    Raises:
+        ValueError: Without tiles or with ``n_episodes < 1``.
+    """
+    from floodrl.sim.env import FleetCoverageEnv
+
+    if not tiles or n_episodes < 1:
+        raise ValueError("imitation: needs at least one tile and one episode")
+    started = time.perf_counter()
+    n_envs = max(1, min(n_envs, n_episodes))
+    bank = [FleetCoverageEnv(list(tiles), fleet=params.fleet, sensor=params.sensor,
+                             observation=params.observation, reward=params.reward,
+                             spawn=params.spawn, spawn_mode=params.spawn.train)
+            for _ in range(n_envs)]
+    controller = teacher(bank)
+    images: list[NDArray[np.uint8]] = []
+    vectors: list[NDArray[np.float32]] = []
+    actions: list[NDArray[np.int64]] = []
+    rng = np.random.default_rng(seed)
+    rounds = -(-n_episodes // n_envs)
+    for _ in range(rounds):
+        obs = [env.reset(seed=int(rng.integers(2**31)))[0] for env in bank]
+        done = np.zeros(n_envs, dtype=bool)
+        start = np.ones(n_envs, dtype=bool)
+        state: Any = None
+        while not done.all():
+            batch = {key: np.stack([o[key] for o in obs]) for key in obs[0]}
+            act, state = controller.predict(batch, state=state, episode_start=start,
+                                            deterministic=True)
+            start = np.zeros(n_envs, dtype=bool)
+            act = np.asarray(act, dtype=np.int64)
+            live = np.flatnonzero(~done)
+            images.append(batch["image"][live])
+            vectors.append(batch["vector"][live])
+            actions.append(act[live])
+            for i in live:
+                ob, _, terminated, truncated, _ = bank[i].step(act[i])
+                obs[i] = ob
+                done[i] = bool(terminated or truncated)
+    demos = Demonstrations(image=np.concatenate(images), vector=np.concatenate(vectors),
+                           actions=np.concatenate(actions), episodes=rounds * n_envs,
+                           seconds=time.perf_counter() - started)
+    log.info("imitation: %d decisions from %d teacher episodes in %.0f s", len(demos),
+             demos.episodes, demos.seconds)
+    return demos
+
+
+def clone_behaviour(policy: Any, demos: Demonstrations, epochs: int, batch_size: int,
+                    learning_rate: float, seed: int,
+                    on_epoch: Callable[[int, float, float], None] | None = None
+                    ) -> list[dict[str, float]]:
+    """Fit ``policy`` (an SB3 actor-critic) to the demonstrations by maximum likelihood.
+
+    Args:
+        policy: The policy; its features extractor and action head are trained.
+        demos: The teacher's decisions.
+        epochs: Passes over the demonstrations.
+        batch_size: Decisions per gradient step.
+        learning_rate: Adam step size (a separate optimiser; PPO's is left untouched).
+        seed: Seed of the shuffling.
+        on_epoch: Called with ``(epoch, mean loss, accuracy)`` after each pass.
+
+    Returns:
+        One ``{"epoch", "loss", "accuracy"}`` row per pass; accuracy is the fraction of drone
+        actions the policy's most likely action matches.
+    """
+    device = policy.device
+    optimiser = th.optim.Adam(policy.parameters(), lr=learning_rate)
+    rng = np.random.default_rng(seed)
+    history: list[dict[str, float]] = []
+    policy.set_training_mode(True)
+    for epoch in range(epochs):
+        order = rng.permutation(len(demos))
+        losses: list[float] = []
+        hits = 0
+        for lo in range(0, len(order), batch_size):
+            idx = order[lo:lo + batch_size]
+            obs = {"image": th.as_tensor(demos.image[idx], device=device),
+                   "vector": th.as_tensor(demos.vector[idx], device=device)}
+            target = th.as_tensor(demos.actions[idx], device=device)
+            distribution = policy.get_distribution(obs)
+            loss = -distribution.log_prob(target).mean()
+            optimiser.zero_grad()
+            loss.backward()
+            th.nn.utils.clip_grad_norm_(policy.parameters(), 0.5)
+            optimiser.step()
+            losses.append(float(loss.detach()))
+            with th.no_grad():
+                hits += int((distribution.mode() == target).sum())
+        row = {"epoch": float(epoch + 1), "loss": float(np.mean(losses)),
+               "accuracy": hits / float(demos.actions.size)}
+        history.append(row)
+        if on_epoch is not None:
+            on_epoch(epoch + 1, row["loss"], row["accuracy"])
+    policy.set_training_mode(False)
+    return history

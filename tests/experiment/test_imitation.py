@@ -1,0 +1,94 @@
+"""Behaviour cloning: recorded demonstrations and a policy that learns to copy them."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from stable_baselines3 import PPO
+
+from floodrl.config import ConfigError, Params, Ppo, Train, from_dict
+from floodrl.experiment.imitation import clone_behaviour, collect_demonstrations
+from floodrl.experiment.train import make_training_env, train_agent
+from floodrl.planners.lawnmower import LawnmowerPlanner
+from floodrl.policy import FleetPolicy, policy_kwargs
+from floodrl.sim.fixtures import make_tile
+
+TILE_PX = 300
+
+
+def _params(**train: object) -> Params:
+    params = Params()
+    return dataclasses.replace(
+        params, fleet=dataclasses.replace(params.fleet, horizon_s=12.0),
+        ppo=Ppo(n_steps=32, batch_size=64, n_epochs=1),
+        train=Train(**{"total_timesteps": 128, "n_envs": 4, "eval_every_steps": 128,
+                       "checkpoint_every_steps": 128, "eval_seeds": 1, "progress_bar": False,
+                       "torch_threads": 1, "device": "cpu", "val_augment": False,
+                       **train}))  # type: ignore[arg-type]
+
+
+class _Turner:
+    """A teacher that always turns drone 0 left and flies the others straight."""
+
+    def predict(self, obs: dict[str, np.ndarray], **_: Any) -> tuple[np.ndarray, None]:
+        actions = np.ones((len(obs["vector"]), 3), np.int64)
+        actions[:, 0] = 0
+        return actions, None
+
+
+def test_demonstrations_record_every_decision_of_the_teacher() -> None:
+    params = _params()
+    tiles = [make_tile("village", TILE_PX, 1), make_tile("empty", TILE_PX, 2)]
+
+    def lawnmower(bank: Sequence[Any]) -> LawnmowerPlanner:
+        return LawnmowerPlanner(params.fleet, params.sensor, TILE_PX * 2.0)
+
+    demos = collect_demonstrations(tiles, lawnmower, 3, params, seed=0, n_envs=2)
+    assert demos.episodes == 4  # two rounds of two envs
+    # 12 s at 0.8 s per decision: 15 decisions an episode unless one crashes.
+    assert 4 <= len(demos) <= 4 * 15
+    assert demos.image.shape == (len(demos), 12, 96, 96) and demos.image.dtype == np.uint8
+    assert demos.vector.shape == (len(demos), 12)
+    assert demos.actions.shape == (len(demos), 3) and set(np.unique(demos.actions)) <= {0, 1, 2}
+    with pytest.raises(ValueError, match="imitation"):
+        collect_demonstrations([], lawnmower, 3, params, seed=0)
+
+
+def test_cloning_copies_a_simple_teacher() -> None:
+    params = _params()
+    tiles = [make_tile("village", TILE_PX, 1)]
+    demos = collect_demonstrations(tiles, lambda bank: _Turner(), 4, params, seed=0, n_envs=4)
+    model = PPO(FleetPolicy, make_training_env(tiles, params, 0), n_steps=8, batch_size=8,
+                policy_kwargs=policy_kwargs("fast"), device="cpu", seed=0)
+    history = clone_behaviour(model.policy, demos, epochs=6, batch_size=32,
+                              learning_rate=3e-3, seed=0)
+    assert history[-1]["loss"] < history[0]["loss"]
+    assert history[-1]["accuracy"] > 0.95
+
+
+def test_imitation_needs_a_teacher(tmp_path: Path) -> None:
+    params = _params(imitation="greedy", imitation_episodes=2, imitation_epochs=1)
+    tiles = [make_tile("village", TILE_PX, 1)]
+    with pytest.raises(ValueError, match="no teacher"):
+        train_agent(tiles, tiles, params, tmp_path / "agent.zip", tmp_path / "ckpt")
+    with pytest.raises(ConfigError, match="train.imitation"):
+        from_dict(Train, {"imitation": "oracle"}, "train")
+
+
+@pytest.mark.slow
+def test_training_starts_from_the_cloned_teacher(tmp_path: Path) -> None:
+    params = _params(imitation="greedy", imitation_episodes=4, imitation_epochs=2)
+    tiles = [make_tile("village", TILE_PX, 1), make_tile("empty", TILE_PX, 2)]
+    result = train_agent(tiles, tiles, params, tmp_path / "agent.zip", tmp_path / "ckpt",
+                         teacher=lambda bank: _Turner())
+    assert result.num_timesteps == 128
+    import json
+
+    report = json.loads((tmp_path / "ckpt" / "state.json").read_text())["imitation"]
+    assert report["teacher"] == "greedy" and report["decisions"] > 0
+    assert len(report["history"]) == 2
