@@ -109,7 +109,7 @@ ppo:                             # stable_baselines3.PPO arguments (tuned on the
   target_kl: null
   normalize_reward: true         # VecNormalize(norm_obs=False): rewards scaled by the return's std
 train:
-  total_timesteps: 160000        # decisions, summed over envs (~7 min of PPO on 2 CPU cores)
+  total_timesteps: 100000        # decisions, summed over envs (~6 min of PPO on 2 CPU cores)
   n_envs: 16                     # envs stepped in one process (BatchedFleetVecEnv)
   damaged_tile_repeat: 4         # tiles with targets drawn 4x as often (most tiles are empty)
   augment: dihedral              # dihedral (8 rotations/reflections of every train tile) | none
