@@ -360,6 +360,19 @@ def discovery_curve_frame(table: EpisodeTable, confidence: float) -> pd.DataFram
     return frame
 
 
+def _log_nested(prefix: str, nested: Mapping[str, Mapping[str, Mapping[str, Any]]]) -> None:
+    """Log ``{group: {method: {metric: {"mean", "ci95"}}}}`` as MLflow metrics
+    ``<prefix><group>/<method>/<metric>`` and ``…_ci95``."""
+    from floodrl.experiment.tracking import log_metrics
+
+    for group, methods in nested.items():
+        for method, metrics in methods.items():
+            log_metrics({f"{prefix}{group}/{method}/{metric}": value["mean"]
+                         for metric, value in metrics.items()})
+            log_metrics({f"{prefix}{group}/{method}/{metric}_ci95": value["ci95"]
+                         for metric, value in metrics.items()})
+
+
 def run_evaluate(params: Params, root: Path) -> dict[str, Any]:
     """Stage ``evaluate``: every test tile × ``evaluate.n_seeds`` seeds, agent and Lawnmower.
 
@@ -407,18 +420,8 @@ def run_evaluate(params: Params, root: Path) -> dict[str, Any]:
             write_text_atomic(root / common.DECOMPOSITION.with_suffix(".md"), markdown_table(
                 parts, f"{params.data.scenario}: discovery gain over the Lawnmower"))
             log_metrics({f"decomposition/{k}": v["mean"] for k, v in parts.items()})
-        for group, methods in paired.items():
-            for method, metrics in methods.items():
-                log_metrics({f"paired/{group}/{method}/{metric}": value["mean"]
-                             for metric, value in metrics.items()})
-                log_metrics({f"paired/{group}/{method}/{metric}_ci95": value["ci95"]
-                             for metric, value in metrics.items()})
-        for group, methods in summary.items():
-            for method, metrics in methods.items():
-                log_metrics({f"{group}/{method}/{metric}": value["mean"]
-                             for metric, value in metrics.items()})
-                log_metrics({f"{group}/{method}/{metric}_ci95": value["ci95"]
-                             for metric, value in metrics.items()})
+        _log_nested("paired/", paired)
+        _log_nested("", summary)
         log_metrics({"eval_wall_s": wall, "n_episodes": float(len(table.rows))})
         for path in (common.METRICS, common.PAIRED, common.EPISODES, common.DISCOVERY_CURVE,
                      common.DECOMPOSITION, common.DECOMPOSITION.with_suffix(".md")):

@@ -355,15 +355,6 @@ def trial_params(params: Params, config: TrialConfig, hpo: Hpo) -> Params:
     return dataclasses.replace(sampled, train=train)
 
 
-def _teacher(params: Params, train_tiles: Sequence[Tile],
-             val_tiles: Sequence[Tile]) -> Any:
-    """The imitation teacher of a trial or candidate (fitted only if it is used)."""
-    from floodrl.experiment.train import LazyTeacher
-
-    return (LazyTeacher(params, train_tiles, val_tiles)
-            if params.train.imitation != "none" else None)
-
-
 def ppo_train_and_validate(train_tiles: Sequence[Tile],
                            val_tiles: Sequence[Tile]) -> TrainAndValidate:
     """The real trial objective: :func:`floodrl.experiment.train.train_agent` on these tiles.
@@ -373,11 +364,11 @@ def ppo_train_and_validate(train_tiles: Sequence[Tile],
     ``crash_rate``, …) plus ``steps_per_s``.
     """
     def train_and_validate(params: Params, work_dir: Path) -> Mapping[str, float]:
-        from floodrl.experiment.train import train_agent
+        from floodrl.experiment.train import imitation_teacher, train_agent
 
         result = train_agent(train_tiles, val_tiles, params, work_dir / "model.zip",
                              work_dir / "checkpoints",
-                             teacher=_teacher(params, train_tiles, val_tiles))
+                             teacher=imitation_teacher(params, train_tiles, val_tiles))
         return {**result.best, "steps_per_s": result.steps_per_s,
                 "train_wall_s": result.wall_s}
 
@@ -668,7 +659,7 @@ def run_selection(params: Params, root: Path, hpo: Hpo, study: optuna.Study,
     from floodrl.experiment.hpo_figure import fig4_candidates
     from floodrl.experiment.stats import summarize
     from floodrl.experiment.tracking import log_metrics, write_json_atomic
-    from floodrl.experiment.train import is_better, train_agent
+    from floodrl.experiment.train import imitation_teacher, is_better, train_agent
 
     front = study.best_trials
     if not front:
@@ -686,7 +677,7 @@ def run_selection(params: Params, root: Path, hpo: Hpo, study: optuna.Study,
         seed = hpo.retrain_seed + k
         cand = dataclasses.replace(sampled, train=dataclasses.replace(
             sampled.train, seed=seed, total_timesteps=timesteps, imitation=hpo.imitation))
-        teacher = _teacher(cand, train_tiles, val_tiles)
+        teacher = imitation_teacher(cand, train_tiles, val_tiles)
         folder = work / f"candidate-{trial.number}-seed{seed}"
         if parent is not None:
             with mlflow.start_run(experiment_id=parent[1], run_name=f"candidate-{trial.number}",

@@ -167,11 +167,7 @@ def log_metrics(values: Mapping[str, float], step: int | None = None) -> None:
 
 def write_json_atomic(path: Path, payload: Any) -> None:
     """Write JSON (NaN as null) to a temporary file beside ``path``, then rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(_nan_to_none(payload), indent=2, sort_keys=False) + "\n")
-    tmp.replace(path)
+    write_text_atomic(path, json.dumps(_nan_to_none(payload), indent=2, sort_keys=False) + "\n")
 
 
 def write_text_atomic(path: Path, text: str) -> None:

@@ -487,28 +487,23 @@ def _imitate(model: PPO, train_tiles: Sequence[Tile], params: Params,
     return report
 
 
-class LazyTeacher:
-    """A teacher factory that fits the teacher only when called."""
+def imitation_teacher(params: Params, train_tiles: Sequence[Tile], val_tiles: Sequence[Tile]
+                      ) -> Callable[[Sequence[Any]], Any] | None:
+    """The controller factory ``train.imitation`` names, or None for ``none``.
 
-    def __init__(self, params: Params, train_tiles: Sequence[Tile],
-                 val_tiles: Sequence[Tile]) -> None:
-        self.args = (params, train_tiles, val_tiles)
-
-    def __call__(self, bank: Sequence[Any]) -> Any:
-        factory = imitation_teacher(*self.args)
-        assert factory is not None
-        return factory(bank)
-
-
-def imitation_teacher(params: Params, train_tiles: Sequence[Tile],
-                      val_tiles: Sequence[Tile]) -> Callable[[Sequence[Any]], Any] | None:
-    """The controller factory ``train.imitation`` names, fitted on the training tiles."""
+    The teacher (its prior map, fitted on the training tiles) is fitted only when the factory
+    is called: a resumed run has its clone in the checkpoint and never calls it.
+    """
     if params.train.imitation == "none":
         return None
-    from floodrl.experiment.baselines import GREEDY, baseline_methods, fit_baselines
 
-    artifacts = fit_baselines(train_tiles, val_tiles, params, methods=[GREEDY])
-    return baseline_methods(artifacts, params, [GREEDY])[GREEDY]
+    def factory(bank: Sequence[Any]) -> Any:
+        from floodrl.experiment.baselines import GREEDY, baseline_methods, fit_baselines
+
+        artifacts = fit_baselines(train_tiles, val_tiles, params, methods=[GREEDY])
+        return baseline_methods(artifacts, params, [GREEDY])[GREEDY](bank)
+
+    return factory
 
 
 def run_train(params: Params, root: Path) -> dict[str, Any]:
@@ -533,13 +528,10 @@ def run_train(params: Params, root: Path) -> dict[str, Any]:
     with stage_run("train", logged, root, params.data.scenario,
                    record=root / common.RUNS_DIR / "train.json"):
         mlflow.log_params({"n_train_tiles": len(train_tiles), "n_val_tiles": len(val_tiles)})
-        # Fitted only if a fresh run clones it; a resumed run has the clone in its checkpoint.
-        teacher = (LazyTeacher(params, train_tiles, val_tiles)
-                   if params.train.imitation != "none" else None)
         result = train_agent(train_tiles, val_tiles, params, root / common.MODEL,
                              root / common.CHECKPOINTS,
                              baseline=common.lawnmower_factory(params, val_tiles[0].size_m[1]),
-                             teacher=teacher)
+                             teacher=imitation_teacher(params, train_tiles, val_tiles))
         common.write_csv(pd.DataFrame(result.history), root / common.TRAIN_HISTORY)
         best = {k: v for k, v in result.best.items() if k not in ("step", "wall_s")}
         metrics = {
