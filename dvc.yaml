@@ -62,6 +62,7 @@ stages:
       - floodrl/experiment/imitation.py
       - floodrl/experiment/baselines.py
       - floodrl/experiment/prior_model.py
+      - floodrl/experiment/context.py
       - floodrl/planners/greedy.py
       - floodrl/experiment/evaluate.py
       - floodrl/experiment/common.py
@@ -94,11 +95,12 @@ stages:
       - policy
       - ppo
       - train
-      - baselines.seed             # the imitation teacher (train.imitation: greedy)
+      - baselines.seed             # the prior (context channels) and the imitation teacher
       - baselines.prior
       - baselines.greedy
     outs:
       - models/agent.zip
+      - models/prior.pkl           # the damage prior of the context channels (train tiles only)
       - models/checkpoints:
           persist: true            # a re-run after a kill resumes from here (fingerprinted)
       - reports/train/history.csv:
@@ -132,7 +134,9 @@ stages:
       - floodrl/planners/greedy.py
       - floodrl/sim/shield.py
       - floodrl/sim/motion.py
+      - floodrl/experiment/context.py
       - models/agent.zip
+      - models/prior.pkl
       - data/tiles/train.zarr
       - data/tiles/val.zarr
       - data/tiles/test.zarr
@@ -190,7 +194,9 @@ stages:
       - floodrl/planners/greedy.py
       - floodrl/geo/tiles.py
       - floodrl/tile.py
+      - floodrl/experiment/context.py
       - models/agent.zip
+      - models/prior.pkl
       - models/baselines
       - data/tiles/test.zarr
       - reports/eval/episodes.csv

@@ -62,6 +62,8 @@ observation:
   coverage_window_m: 500.0
   layer_window_m: 800.0          # not in the paper (null = the 192 m camera footprint): DEM, OSM and
                                  #   flood extent over 800 m, damage grades only inside the footprint
+  context_window_m: 2400.0       # not in the paper (null = none): 2 more channels per drone, the
+                                 #   damage prior (fitted on the train tiles) and coverage over 2.4 km
 reward:                          # paper values in floodrl.config.Reward; tuned on the val tiles:
   pixel: 0.0015                  #   paper 1e-4 (the agent then gave up 8 points of coverage)
   flood: 0.002                   #   paper 0.02, 0.05, 0.10: the flood term outweighed damage

@@ -243,17 +243,29 @@ class Observation:
         layer_window_m: Side of the DEM/infrastructure/flood window, metres; None = the camera
             footprint (the paper: 192 m at 2 m per pixel). Wider, the ring outside the footprint
             shows the static priors and the flood extent but no damage grades.
+        context_window_m: Side of a second, coarse window per drone, metres; None = none (the
+            paper). With it every drone gets two more channels over this window: the damage
+            prior of the tile's static layers (``Tile.prior``) and the coverage history, so
+            damage-prone areas beyond the crops can be seen.
     """
 
     crop_px: int = 96
     coverage_window_m: float = 500.0
     layer_window_m: float | None = None
+    context_window_m: float | None = None
 
     def __post_init__(self) -> None:
         _require(self.crop_px >= 8, "observation.crop_px", "must be >= 8")
         _require(self.coverage_window_m > 0, "observation.coverage_window_m", "must be > 0")
         _require(self.layer_window_m is None or self.layer_window_m > 0,
                  "observation.layer_window_m", "must be > 0 (or null for the camera footprint)")
+        _require(self.context_window_m is None or self.context_window_m > 0,
+                 "observation.context_window_m", "must be > 0 (or null for no context channels)")
+
+    @property
+    def channels_per_drone(self) -> int:
+        """Image channels per drone: 4, or 6 with the context window."""
+        return 4 if self.context_window_m is None else 6
 
 
 @dataclass(frozen=True)
@@ -580,6 +592,10 @@ class Train:
         imitation_episodes: Teacher episodes recorded (training spawn, training tiles).
         imitation_epochs: Passes of behaviour cloning over them.
         imitation_lr: Adam step size of the behaviour cloning.
+        dagger_rounds: DAgger rounds after the cloning: each flies the clone for
+            ``dagger_episodes`` episodes, labels every decision with the teacher's action,
+            adds them to the demonstrations and clones again (0 = plain cloning).
+        dagger_episodes: Episodes flown by the clone per DAgger round.
         torch_threads: Threads torch may use; 0 = one per CPU core.
         device: ``auto`` (CUDA when present), ``cpu`` or ``cuda``.
         eval_every_steps: Validation every this many decisions; the best model is kept.
@@ -605,6 +621,8 @@ class Train:
     imitation_episodes: int = 160
     imitation_epochs: int = 4
     imitation_lr: float = 1e-3
+    dagger_rounds: int = 0
+    dagger_episodes: int = 120
     torch_threads: int = 0
     device: str = "auto"
     eval_every_steps: int = 20_000
@@ -625,6 +643,8 @@ class Train:
         _require(self.imitation_episodes >= 1, "train.imitation_episodes", "must be >= 1")
         _require(self.imitation_epochs >= 0, "train.imitation_epochs", "must be >= 0")
         _require(self.imitation_lr > 0, "train.imitation_lr", "must be > 0")
+        _require(self.dagger_rounds >= 0, "train.dagger_rounds", "must be >= 0")
+        _require(self.dagger_episodes >= 1, "train.dagger_episodes", "must be >= 1")
         _require(self.augment in ("none", "dihedral"), "train.augment",
                  f"unknown augmentation {self.augment!r}; expected none or dihedral")
         _require(self.torch_threads >= 0, "train.torch_threads", "must be >= 0")

@@ -39,6 +39,10 @@ class Tile:
         resolution_m: Pixel size in metres.
         origin_xy: ``(x_west, y_north)`` of the tile in the projected CRS, metres.
         dem_m: Optional ``(H, W)`` float32 terrain height in metres.
+        prior: Optional ``(H, W)`` float32 probability that a pixel is a damage target, from a
+            model of the static layers fitted on the training tiles
+            (:func:`floodrl.experiment.context.attach_prior`); the geodata pipeline never writes
+            it. The simulator needs it only for ``observation.context_window_m``.
     """
 
     tile_id: str
@@ -50,6 +54,7 @@ class Tile:
     resolution_m: float = 2.0
     origin_xy: tuple[float, float] = (0.0, 0.0)
     dem_m: NDArray[np.float32] | None = field(default=None, repr=False)
+    prior: NDArray[np.float32] | None = field(default=None, repr=False)
 
     @property
     def shape(self) -> tuple[int, int]:

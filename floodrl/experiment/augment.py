@@ -50,6 +50,7 @@ def dihedral(tile: Tile, k: int) -> Tile:
         damage=_turn(tile.damage, k), aoi=_turn(tile.aoi, k), resolution_m=tile.resolution_m,
         origin_xy=tile.origin_xy,
         dem_m=None if tile.dem_m is None else _turn(tile.dem_m, k),
+        prior=None if tile.prior is None else _turn(tile.prior, k),
     )
 
 

@@ -152,7 +152,8 @@ def _json_default(value: Any) -> Any:
 
 
 def fit_baselines(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params: Params,
-                  methods: Sequence[str] | None = None) -> BaselineArtifacts:
+                  methods: Sequence[str] | None = None,
+                  prior: PriorModel | None = None) -> BaselineArtifacts:
     """Fit the prior model and the fixed pattern on the training tiles only.
 
     Args:
@@ -160,6 +161,8 @@ def fit_baselines(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params
         val_tiles: The validation split (only scores the prior: ROC-AUC etc.).
         params: All parameters (``baselines``, ``fleet``, ``sensor``, ``spawn``, ``reward``).
         methods: Baselines to prepare (default ``params.baselines.methods``).
+        prior: A prior already fitted on these training tiles (the train stage's
+            ``models/prior.pkl``); fitted here when None.
 
     Returns:
         The fitted artifacts.
@@ -174,7 +177,10 @@ def fit_baselines(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params
     methods = list(cfg.methods if methods is None else methods)
     report: dict[str, Any] = {"methods": methods}
     artifacts = BaselineArtifacts(report=report)
-    if PRIOR_LAWNMOWER in methods or GREEDY in methods:
+    if (PRIOR_LAWNMOWER in methods or GREEDY in methods) and prior is not None:
+        report["prior"] = dict(prior.report)
+        artifacts.prior = prior
+    elif PRIOR_LAWNMOWER in methods or GREEDY in methods:
         started = time.perf_counter()
         prior = fit_prior_model(train_tiles, cfg.prior, params.reward.target_min_grade,
                                 cfg.seed, val_tiles)

@@ -17,6 +17,7 @@ TILE_INDEX = TILES_DIR / "index.gpkg"
 MODEL = Path("models/agent.zip")
 CHECKPOINTS = Path("models/checkpoints")
 BASELINES_DIR = Path("models/baselines")
+PRIOR = Path("models/prior.pkl")
 TRAIN_HISTORY = Path("reports/train/history.csv")
 TRAIN_METRICS = Path("reports/train/metrics.json")
 EPISODES = Path("reports/eval/episodes.csv")

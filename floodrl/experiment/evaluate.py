@@ -286,8 +286,10 @@ def evaluate_methods(params: Params, root: Path, tiles: Sequence[Tile],
         ModelFileError: If the model is missing, corrupt or made for another environment.
     """
     from floodrl.experiment import common
+    from floodrl.experiment.context import context_tiles
     from floodrl.sim.env import FleetCoverageEnv
 
+    tiles = context_tiles(tiles, params.observation, root / common.PRIOR)
     agent = load_agent(root / common.MODEL)
     probe = FleetCoverageEnv(list(tiles[:1]), fleet=params.fleet, sensor=params.sensor,
                              observation=params.observation, reward=params.reward,
@@ -309,8 +311,14 @@ def evaluate_methods(params: Params, root: Path, tiles: Sequence[Tile],
 
         if fit_baselines_now:
             # Fitted on the training tiles only; validation tiles only score the prior.
+            from floodrl.experiment.prior_model import PriorModel
+
+            # The train stage's prior when there is one (the agent's context channels show it).
+            prior = (PriorModel.load(root / common.PRIOR) if (root / common.PRIOR).is_file()
+                     else None)
             artifacts = fit_baselines(common.load_split(params, root, "train"),
-                                      common.load_split(params, root, "val"), params)
+                                      common.load_split(params, root, "val"), params,
+                                      prior=prior)
             artifacts.save(root / common.BASELINES_DIR)
             methods.update(baseline_methods(artifacts, params))
         elif (root / common.BASELINES_DIR).exists():

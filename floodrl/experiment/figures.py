@@ -114,11 +114,13 @@ def _env(tiles: Sequence[Tile], params: Params, spawn_mode: str,
 
 def fig2_observation(tile: Tile, params: Params, seed: int, path: Path, dpi: int = 110,
                      decisions: int = 12) -> Path:
-    """Fig. 2: the four egocentric channels of drone 1 after ``decisions`` straight decisions.
+    """Fig. 2: the egocentric channels of drone 1 after ``decisions`` straight decisions.
 
     The coverage channel spans ``observation.coverage_window_m``, the other three the layer
     window (``observation.layer_window_m``, by default the camera footprint); the yellow dotted
-    squares mark the camera footprint on every channel that is wider than it.
+    squares mark the camera footprint on every channel that is wider than it. With
+    ``observation.context_window_m`` two more panels show the context channels (damage prior
+    and coverage over that window).
     """
     from floodrl.sim.env import layer_window_m
 
@@ -130,20 +132,25 @@ def fig2_observation(tile: Tile, params: Params, seed: int, path: Path, dpi: int
         if terminated or truncated:
             break
     image = obs["image"]
-    titles = ("Terrain (DEM)", "Infrastructure (OSM)", "Flood / damage", "Coverage history")
-    fig = Figure(figsize=(15, 4))
-    axes = fig.subplots(1, 4)
+    context_m = params.observation.context_window_m
+    titles = ["Terrain (DEM)", "Infrastructure (OSM)", "Flood / damage", "Coverage history"]
+    if context_m is not None:
+        titles += [f"Damage prior ({context_m:g} m)", f"Coverage ({context_m:g} m)"]
+    fig = Figure(figsize=(3.75 * len(titles), 4))
+    axes = fig.subplots(1, len(titles))
     crop = params.observation.crop_px
     for c, (ax, title) in enumerate(zip(axes, titles, strict=True)):
-        ax.imshow(image[c], cmap="gray" if c != 2 else "magma", vmin=0, vmax=255,
+        ax.imshow(image[c], cmap="magma" if c in (2, 4) else "gray", vmin=0, vmax=255,
                   interpolation="nearest")
         ax.set_title(title)
         ax.set_xticks([])
         ax.set_yticks([])
     layers_m = layer_window_m(params.sensor, params.observation)
     footprint = params.sensor.footprint_m
-    for c, window in enumerate((layers_m, layers_m, layers_m,
-                                params.observation.coverage_window_m)):
+    windows = [layers_m, layers_m, layers_m, params.observation.coverage_window_m]
+    if context_m is not None:
+        windows += [context_m, context_m]
+    for c, window in enumerate(windows):
         if window <= footprint:
             continue
         side = crop * footprint / window
@@ -295,10 +302,12 @@ def run_figures(params: Params, root: Path) -> dict[str, str]:
     import mlflow
 
     from floodrl.experiment import common
+    from floodrl.experiment.context import context_tiles
     from floodrl.experiment.evaluate import evaluate_methods, load_agent
     from floodrl.experiment.tracking import stage_run
 
-    tiles = common.load_split(params, root, "test")
+    tiles = context_tiles(common.load_split(params, root, "test"), params.observation,
+                          root / common.PRIOR)
     logged = common.sections(params, (*common.ENV_SECTIONS, "figures", "evaluate"))
     out = {key: root / common.FIGURES_DIR / name for key, name in common.FIGURE_FILES.items()}
     for needed in (common.EPISODES, common.DISCOVERY_CURVE):

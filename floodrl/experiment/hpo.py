@@ -793,6 +793,7 @@ def run_hpo(params: Params, root: Path, hpo: Hpo | None = None, *, search: bool 
     Returns:
         ``{"front": [...], "selection": {...}}`` (selection only when ``select``).
     """
+    from floodrl.experiment.context import attach_prior, fit_prior, uses_context
     from floodrl.experiment.stages import (
         TILE_INDEX,
         lawnmower_factory,
@@ -809,6 +810,11 @@ def run_hpo(params: Params, root: Path, hpo: Hpo | None = None, *, search: bool 
     if not train_tiles or not val_tiles:
         raise HpoError(f"{root / 'data/tiles'}: the search needs training and validation tiles")
     digest = tiles_digest(train_tiles) + tiles_digest(val_tiles)
+    prior = None
+    if uses_context(params.observation):
+        prior = fit_prior(params, train_tiles, val_tiles)
+        train_tiles = attach_prior(train_tiles, prior)
+        val_tiles = attach_prior(val_tiles, prior)
     out: dict[str, Any] = {}
     if search:
         study = run_search(params, root, hpo,
@@ -825,6 +831,8 @@ def run_hpo(params: Params, root: Path, hpo: Hpo | None = None, *, search: bool 
         test_tiles = load_split(params, root, "test")
         if not test_tiles:
             raise HpoError(f"{root / 'data/tiles/test.zarr'}: no test tiles")
+        if prior is not None:
+            test_tiles = attach_prior(test_tiles, prior)
         classes = tile_classes(root) if (root / TILE_INDEX).exists() else {}
         if baseline is None:
             baseline = lawnmower_factory(params, test_tiles[0].size_m[1])

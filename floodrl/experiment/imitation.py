@@ -10,7 +10,10 @@ damage from what the egocentric crops show; PPO then improves on it with its own
 The demonstrations are the teacher's flights on the *training* tiles with the training spawn,
 recorded as the agent would observe them (uint8 crops and the kinematic vector) with the
 teacher's joint actions. :func:`clone_behaviour` maximises the policy's log-likelihood of those
-actions (cross-entropy over each drone's three actions).
+actions (cross-entropy over each drone's three actions). Plain cloning only ever sees the
+teacher's own states; with ``train.dagger_rounds`` (DAgger, Ross et al. 2011) the clone then
+flies itself, the teacher labels the states the clone reaches, and the clone is fitted again on
+all the labels, so it learns to recover from its own mistakes.
 """
 
 from __future__ import annotations
@@ -54,11 +57,19 @@ class Demonstrations:
     def __len__(self) -> int:
         return int(self.actions.shape[0])
 
+    def __add__(self, other: Demonstrations) -> Demonstrations:
+        return Demonstrations(image=np.concatenate([self.image, other.image]),
+                              vector=np.concatenate([self.vector, other.vector]),
+                              actions=np.concatenate([self.actions, other.actions]),
+                              episodes=self.episodes + other.episodes,
+                              seconds=self.seconds + other.seconds)
+
 
 def collect_demonstrations(tiles: Sequence[Tile], teacher: Teacher, n_episodes: int,
-                           params: Params, seed: int, n_envs: int = 16) -> Demonstrations:
-    """Fly ``teacher`` for ``n_episodes`` episodes on ``tiles`` (drawn uniformly, with
-    ``spawn.train`` spawns) and record every decision.
+                           params: Params, seed: int, n_envs: int = 16,
+                           pilot: Any = None) -> Demonstrations:
+    """Fly ``teacher`` (or ``pilot``) for ``n_episodes`` episodes on ``tiles`` (drawn
+    uniformly, with ``spawn.train`` spawns) and record every decision with the teacher's action.
 
     Args:
         tiles: Tiles to draw from (the training split; repeat a tile to weight it).
@@ -70,6 +81,9 @@ def collect_demonstrations(tiles: Sequence[Tile], teacher: Teacher, n_episodes: 
             ``spawn``).
         seed: Seed of the tile draws and spawns.
         n_envs: Environments flown side by side.
+        pilot: Optional controller with SB3's batched ``predict`` (the clone, for DAgger):
+            it flies (stochastically), while the teacher, fed the same observations, only
+            labels.
 
     Returns:
         The demonstrations.
@@ -104,19 +118,22 @@ def collect_demonstrations(tiles: Sequence[Tile], teacher: Teacher, n_episodes: 
                                             deterministic=True)
             start = np.zeros(n_envs, dtype=bool)
             act = np.asarray(act, dtype=np.int64)
+            flown = act
+            if pilot is not None:
+                flown = np.asarray(pilot.predict(batch, deterministic=False)[0], dtype=np.int64)
             live = np.flatnonzero(~done)
             images.append(batch["image"][live])
             vectors.append(batch["vector"][live])
             actions.append(act[live])
             for i in live:
-                ob, _, terminated, truncated, _ = bank[i].step(act[i])
+                ob, _, terminated, truncated, _ = bank[i].step(flown[i])
                 obs[i] = ob
                 done[i] = bool(terminated or truncated)
     demos = Demonstrations(image=np.concatenate(images), vector=np.concatenate(vectors),
                            actions=np.concatenate(actions), episodes=rounds * n_envs,
                            seconds=time.perf_counter() - started)
-    log.info("imitation: %d decisions from %d teacher episodes in %.0f s", len(demos),
-             demos.episodes, demos.seconds)
+    log.info("imitation: %d decisions from %d %s episodes in %.0f s", len(demos),
+             demos.episodes, "teacher" if pilot is None else "pilot", demos.seconds)
     return demos
 
 

@@ -26,7 +26,7 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch as th
@@ -43,6 +43,9 @@ from floodrl.experiment.stats import mean_ci
 from floodrl.experiment.tracking import MlflowWriter, log_metrics, write_json_atomic
 from floodrl.policy import FleetPolicy, policy_kwargs
 from floodrl.tile import Tile
+
+if TYPE_CHECKING:
+    from floodrl.experiment.prior_model import PriorModel
 
 STATE_FILE = "state.json"
 MODEL_FILE = "model.zip"
@@ -114,9 +117,10 @@ def tiles_digest(tiles: Sequence[Tile]) -> str:
 
 def training_config(params: Params) -> dict[str, Any]:
     """The sections that determine a training run (what the fingerprint and MLflow log); the
-    ``baselines`` section too when the run clones a planner."""
+    ``baselines`` section too when the run clones a planner or sees the prior's context
+    channels."""
     names = ["fleet", "sensor", "observation", "reward", "spawn", "policy", "ppo", "train"]
-    if params.train.imitation != "none":
+    if params.train.imitation != "none" or params.observation.context_window_m is not None:
         names.append("baselines")
     return {name: asdict(getattr(params, name)) for name in names} | {"profile": params.profile}
 
@@ -469,38 +473,56 @@ def _imitate(model: PPO, train_tiles: Sequence[Tile], params: Params,
     # computed once per distinct tile.
     tiles = training_tile_list(train_tiles, dataclasses.replace(
         params, train=dataclasses.replace(cfg, augment="none")))
+    started = time.perf_counter()
     demos = collect_demonstrations(tiles, teacher, cfg.imitation_episodes, params, cfg.seed,
                                    cfg.n_envs)
-    started = time.perf_counter()
+    epochs_done = 0
 
     def show(epoch: int, loss: float, accuracy: float) -> None:
-        log_metrics({"imitation/loss": loss, "imitation/accuracy": accuracy}, step=epoch)
-        print(f"imitation: epoch {epoch} loss {loss:.3f} accuracy {accuracy:.3f}",
+        log_metrics({"imitation/loss": loss, "imitation/accuracy": accuracy},
+                    step=epochs_done + epoch)
+        print(f"imitation: epoch {epochs_done + epoch} loss {loss:.3f} accuracy {accuracy:.3f}",
               file=sys.stderr, flush=True)
 
     history = clone_behaviour(model.policy, demos, cfg.imitation_epochs,
                               params.ppo.batch_size, cfg.imitation_lr, cfg.seed, show)
+    for round_ in range(cfg.dagger_rounds):
+        epochs_done += cfg.imitation_epochs
+        flown = collect_demonstrations(tiles, teacher, cfg.dagger_episodes, params,
+                                       cfg.seed + 1 + round_, cfg.n_envs, pilot=model)
+        demos = demos + flown
+        history += clone_behaviour(model.policy, demos, cfg.imitation_epochs,
+                                   params.ppo.batch_size, cfg.imitation_lr, cfg.seed + 1 + round_,
+                                   show)
     report = {"teacher": cfg.imitation, "decisions": len(demos), "episodes": demos.episodes,
-              "record_s": round(demos.seconds, 1),
-              "clone_s": round(time.perf_counter() - started, 1), "history": history}
+              "dagger_rounds": cfg.dagger_rounds, "record_s": round(demos.seconds, 1),
+              "clone_s": round(time.perf_counter() - started - demos.seconds, 1),
+              "history": history}
     log_metrics({"imitation/record_s": demos.seconds, "imitation/decisions": float(len(demos))})
     return report
 
 
-def imitation_teacher(params: Params, train_tiles: Sequence[Tile], val_tiles: Sequence[Tile]
-                      ) -> Callable[[Sequence[Any]], Any] | None:
+def imitation_teacher(params: Params, train_tiles: Sequence[Tile], val_tiles: Sequence[Tile],
+                      prior: PriorModel | None = None) -> Callable[[Sequence[Any]], Any] | None:
     """The controller factory ``train.imitation`` names, or None for ``none``.
 
-    The teacher (its prior map, fitted on the training tiles) is fitted only when the factory
-    is called: a resumed run has its clone in the checkpoint and never calls it.
+    The teacher flies on ``prior`` when given; otherwise its prior map is fitted on the
+    training tiles when the factory is called (a resumed run has its clone in the checkpoint
+    and never calls it).
     """
     if params.train.imitation == "none":
         return None
 
     def factory(bank: Sequence[Any]) -> Any:
-        from floodrl.experiment.baselines import GREEDY, baseline_methods, fit_baselines
+        from floodrl.experiment.baselines import (
+            GREEDY,
+            BaselineArtifacts,
+            baseline_methods,
+            fit_baselines,
+        )
 
-        artifacts = fit_baselines(train_tiles, val_tiles, params, methods=[GREEDY])
+        artifacts = (fit_baselines(train_tiles, val_tiles, params, methods=[GREEDY])
+                     if prior is None else BaselineArtifacts(prior=prior))
         return baseline_methods(artifacts, params, [GREEDY])[GREEDY](bank)
 
     return factory
@@ -509,7 +531,9 @@ def imitation_teacher(params: Params, train_tiles: Sequence[Tile], val_tiles: Se
 def run_train(params: Params, root: Path) -> dict[str, Any]:
     """Stage ``train``: PPO on the training tiles, the best model on the validation tiles.
 
-    Writes ``models/agent.zip``, ``reports/train/history.csv`` (one row per validation),
+    Writes ``models/agent.zip``, ``models/prior.pkl`` (the damage prior of the context
+    channels and the teacher, fitted on the training tiles), ``reports/train/history.csv``
+    (one row per validation),
     ``reports/train/metrics.json`` and ``reports/mlflow/train.json``; checkpoints live in
     ``models/checkpoints`` (a DVC output with ``persist: true``, so a re-run after a kill
     resumes).
@@ -519,11 +543,18 @@ def run_train(params: Params, root: Path) -> dict[str, Any]:
 
     from floodrl.config import apply_profile
     from floodrl.experiment import common
+    from floodrl.experiment.context import attach_prior, fit_prior, uses_context
     from floodrl.experiment.tracking import stage_run
 
     params = apply_profile(params)
     train_tiles = common.load_split(params, root, "train")
     val_tiles = common.load_split(params, root, "val")
+    # Fitted on every run (seconds), so the stage always writes it and a resume sees the same.
+    prior = fit_prior(params, train_tiles, val_tiles)
+    prior.save(root / common.PRIOR)
+    if uses_context(params.observation):
+        train_tiles = attach_prior(train_tiles, prior)
+        val_tiles = attach_prior(val_tiles, prior)
     logged = common.sections(params, ("profile", *common.ENV_SECTIONS, "policy", "ppo", "train"))
     with stage_run("train", logged, root, params.data.scenario,
                    record=root / common.RUNS_DIR / "train.json"):
@@ -531,7 +562,7 @@ def run_train(params: Params, root: Path) -> dict[str, Any]:
         result = train_agent(train_tiles, val_tiles, params, root / common.MODEL,
                              root / common.CHECKPOINTS,
                              baseline=common.lawnmower_factory(params, val_tiles[0].size_m[1]),
-                             teacher=imitation_teacher(params, train_tiles, val_tiles))
+                             teacher=imitation_teacher(params, train_tiles, val_tiles, prior))
         common.write_csv(pd.DataFrame(result.history), root / common.TRAIN_HISTORY)
         best = {k: v for k, v in result.best.items() if k not in ("step", "wall_s")}
         metrics = {
@@ -549,6 +580,7 @@ def run_train(params: Params, root: Path) -> dict[str, Any]:
                      "best_step": result.best["step"],
                      **{f"best_val/{k}": v for k, v in best.items()}})
         mlflow.log_artifact(str(root / common.MODEL), "model")
+        mlflow.log_artifact(str(root / common.PRIOR), "model")
         for path in (common.TRAIN_HISTORY, common.TRAIN_METRICS):
             mlflow.log_artifact(str(root / path), "train")
     return metrics

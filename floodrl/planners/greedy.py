@@ -81,13 +81,14 @@ def _reveal(image: NDArray[np.uint8], poses: NDArray[np.float64], prior: NDArray
     h_px, w_px = seen.shape
     map_h = h_px * res
     p = image.shape[1]
+    per = image.shape[0] // poses.shape[0]  # 4 channels per drone, 6 with context
     lo, hi = kernels.footprint_crop_range(p, layer_step_m, half_m)
     for d in range(poses.shape[0]):
         c = math.cos(poses[d, 2])
         s = math.sin(poses[d, 2])
         row0, col0, dri, dci, drj, dcj = kernels._crop_frame(poses[d, 0], poses[d, 1], c, s,
                                                              layer_step_m, res, map_h, p)
-        chan = image[4 * d + 2]
+        chan = image[per * d + 2]
         for i in range(lo, hi + 1):
             ri = row0 + i * dri
             ci = col0 + i * dci

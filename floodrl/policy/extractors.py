@@ -2,9 +2,12 @@
 
 The observation holds, for a fleet of ``N`` drones,
 
-* ``image`` — uint8 ``(4·N, H, W)`` egocentric crops, drone-major: channels ``4·i … 4·i+3`` are
+* ``image`` — uint8 ``(C·N, H, W)`` egocentric crops, drone-major: channels ``C·i … C·i+3`` are
   drone ``i``'s terrain, infrastructure, flood/damage and coverage views (``H = W =
-  observation.crop_px``, 96 by default). :class:`FleetPolicy` hands it to the extractor as
+  observation.crop_px``, 96 by default); with ``observation.context_window_m``, ``C = 6`` and
+  channels ``C·i+4``, ``C·i+5`` are its wide context view (damage prior, coverage), which a
+  second small CNN (:data:`CONTEXT_CHANNELS` in, ``LateFusionSpec.context_embed`` out, also
+  shared across drones) encodes beside the first. :class:`FleetPolicy` hands it to the extractor as
   uint8, which downsamples it (antialiased, in uint8) and only then scales it to [0, 1]:
   converting and dividing the full-size image first cost a third of a CPU training step.
 * ``vector`` — float32 ``(4·N,)``, drone-major: drone ``i``'s ``x``, ``y`` (normalised by the map
@@ -32,6 +35,7 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
 CHANNELS_PER_DRONE = 4
+CONTEXT_CHANNELS = 2
 VECTOR_PER_DRONE = 4
 
 
@@ -50,6 +54,9 @@ class LateFusionSpec:
         kin_hidden: Hidden and output sizes of the per-drone kinematic MLP.
         fusion_hidden: Hidden and output sizes of the fleet fusion MLP; the last one is the
             features dimension the heads read.
+        context_embed: Per-drone embedding of the context channels, when the observation
+            has them: a 16-channel 5×5 stride-2 stem, two 3×3 stride-2 convolutions of 32
+            channels, average-pooled to 4×4 (512 values), a linear layer to this size.
     """
 
     input_px: int
@@ -59,6 +66,7 @@ class LateFusionSpec:
     kin_hidden: tuple[int, ...]
     fusion_hidden: tuple[int, ...]
     pool: bool = True
+    context_embed: int = 64
 
 
 PAPER_SPEC = LateFusionSpec(
@@ -109,8 +117,8 @@ class LateFusionExtractor(BaseFeaturesExtractor):
     """Per-drone CNN + kinematic MLP with shared weights, fused across the fleet.
 
     Args:
-        observation_space: ``Dict`` with ``image`` ``(4·N, H, W)`` uint8 and ``vector``
-            ``(4·N,)`` float32.
+        observation_space: ``Dict`` with ``image`` ``(C·N, H, W)`` uint8 (``C`` = 4, or 6
+            with context channels) and ``vector`` ``(4·N,)`` float32.
         arch: ``"paper"`` or ``"fast"`` (a key of :data:`SPECS`), or a :class:`LateFusionSpec`.
         image_scale: Factor applied to the image after downsampling: ``1/255`` for raw uint8
             values (SB3 with ``normalize_images=False``, as :func:`floodrl.policy.policy_kwargs`
@@ -118,7 +126,9 @@ class LateFusionExtractor(BaseFeaturesExtractor):
 
     Attributes:
         n_drones: ``N``, from the image's channel count.
-        per_drone_dim: Size of one drone's concatenated embedding (576 for the paper's network).
+        channels_per_drone: ``C``, 4 or 6.
+        per_drone_dim: Size of one drone's concatenated embedding (576 for the paper's network
+            without context channels).
         fleet_dim: ``N · per_drone_dim`` (1,728 for the paper's network and three drones).
 
     Raises:
@@ -132,7 +142,8 @@ class LateFusionExtractor(BaseFeaturesExtractor):
         channels, height, width = (int(s) for s in image_space.shape)
         super().__init__(observation_space, features_dim=spec.fusion_hidden[-1])
         self.spec = spec
-        self.n_drones = channels // CHANNELS_PER_DRONE
+        self.n_drones = int(vector_space.shape[0]) // VECTOR_PER_DRONE
+        self.channels_per_drone = channels // self.n_drones
         self.crop_px = (height, width)
         self.image_scale = float(image_scale)
 
@@ -154,8 +165,18 @@ class LateFusionExtractor(BaseFeaturesExtractor):
             dummy = th.zeros(1, CHANNELS_PER_DRONE, spec.input_px, spec.input_px)
             self.cnn_map_dim = int(self.cnn(dummy).shape[1])
         self.cnn_head = nn.Sequential(nn.Linear(self.cnn_map_dim, spec.cnn_embed), nn.ReLU())
+        self.context_cnn: nn.Module | None = None
+        context_dim = 0
+        if self.channels_per_drone > CHANNELS_PER_DRONE:
+            self.context_cnn = nn.Sequential(
+                nn.Conv2d(CONTEXT_CHANNELS, 16, kernel_size=5, stride=2, padding=2), nn.ReLU(),
+                nn.Conv2d(16, 32, kernel_size=3, stride=2, padding=1), nn.ReLU(),
+                nn.Conv2d(32, 32, kernel_size=3, stride=2, padding=1), nn.ReLU(),
+                nn.AdaptiveAvgPool2d(4), nn.Flatten(),
+                nn.Linear(32 * 4 * 4, spec.context_embed), nn.ReLU())
+            context_dim = spec.context_embed
         self.kinematics, kin_dim = _mlp(spec.kin_hidden, VECTOR_PER_DRONE)
-        self.per_drone_dim = spec.cnn_embed + kin_dim
+        self.per_drone_dim = spec.cnn_embed + context_dim + kin_dim
         self.fleet_dim = self.n_drones * self.per_drone_dim
         self.fusion, _ = _mlp(spec.fusion_hidden, self.fleet_dim)
 
@@ -163,7 +184,7 @@ class LateFusionExtractor(BaseFeaturesExtractor):
         """Per-drone embeddings before fusion.
 
         Args:
-            observations: ``image`` ``(B, 4·N, H, W)`` uint8, or float holding the raw 0–255
+            observations: ``image`` ``(B, C·N, H, W)`` uint8, or float holding the raw 0–255
                 values (see ``image_scale``), and ``vector`` ``(B, 4·N)``.
 
         Returns:
@@ -171,7 +192,7 @@ class LateFusionExtractor(BaseFeaturesExtractor):
         """
         image = observations["image"]
         batch = image.shape[0]
-        crops = image.reshape(batch * self.n_drones, CHANNELS_PER_DRONE, *image.shape[-2:])
+        crops = image.reshape(batch * self.n_drones, self.channels_per_drone, *image.shape[-2:])
         size = self.spec.input_px
         if crops.shape[-2:] != (size, size):
             # Antialiased (a triangle filter as wide as the scale factor) keeps a small target
@@ -179,10 +200,13 @@ class LateFusionExtractor(BaseFeaturesExtractor):
             # times faster than converting to float first.
             crops = F.interpolate(crops, size=(size, size), mode="bilinear", antialias=True,
                                   align_corners=False)
-        visual = self.cnn_head(self.cnn(crops.float() * self.image_scale))
-        kin = self.kinematics(
-            observations["vector"].float().reshape(batch * self.n_drones, VECTOR_PER_DRONE))
-        return th.cat([visual, kin], dim=1).reshape(batch, self.n_drones, self.per_drone_dim)
+        scaled = crops.float() * self.image_scale
+        parts = [self.cnn_head(self.cnn(scaled[:, :CHANNELS_PER_DRONE]))]
+        if self.context_cnn is not None:
+            parts.append(self.context_cnn(scaled[:, CHANNELS_PER_DRONE:]))
+        parts.append(self.kinematics(
+            observations["vector"].float().reshape(batch * self.n_drones, VECTOR_PER_DRONE)))
+        return th.cat(parts, dim=1).reshape(batch, self.n_drones, self.per_drone_dim)
 
     def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:  # type: ignore[override]
         """Fleet features ``(B, features_dim)`` from a batch of observations."""
@@ -204,16 +228,17 @@ def _check_space(space: gym.Space) -> tuple[gym.spaces.Box, gym.spaces.Box]:
         raise ValueError(f"LateFusionExtractor: expected a Dict(image, vector) space, got {space}")
     image, vector = space.spaces["image"], space.spaces["vector"]
     if not isinstance(image, gym.spaces.Box) or len(image.shape) != 3:
-        raise ValueError(f"LateFusionExtractor: image must be a (4N, H, W) Box, got {image}")
+        raise ValueError(f"LateFusionExtractor: image must be a (C·N, H, W) Box, got {image}")
     if not isinstance(vector, gym.spaces.Box) or len(vector.shape) != 1:
         raise ValueError(f"LateFusionExtractor: vector must be a (4N,) Box, got {vector}")
-    channels = int(image.shape[0])
-    if channels % CHANNELS_PER_DRONE or channels == 0:
-        raise ValueError(f"LateFusionExtractor: image has {channels} channels, "
-                         "expected 4 per drone")
-    if int(vector.shape[0]) != channels // CHANNELS_PER_DRONE * VECTOR_PER_DRONE:
-        raise ValueError(f"LateFusionExtractor: vector has {vector.shape[0]} values for "
-                         f"{channels // CHANNELS_PER_DRONE} drones, expected 4 per drone")
+    channels, values = int(image.shape[0]), int(vector.shape[0])
+    if values % VECTOR_PER_DRONE or values == 0:
+        raise ValueError(f"LateFusionExtractor: vector has {values} values, expected 4 per drone")
+    n_drones = values // VECTOR_PER_DRONE
+    allowed = (CHANNELS_PER_DRONE, CHANNELS_PER_DRONE + CONTEXT_CHANNELS)
+    if channels not in tuple(n_drones * c for c in allowed):
+        raise ValueError(f"LateFusionExtractor: image has {channels} channels for {n_drones} "
+                         "drones, expected 4 per drone (6 with context channels)")
     return image, vector
 
 

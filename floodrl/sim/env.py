@@ -29,7 +29,11 @@ Observation ``Dict``:
   crop is centred on the drone and rotated so that its heading points **up** (row 0 ahead, column
   ``P − 1`` to its right). Sampling is nearest-neighbour: each crop pixel takes the grid cell that
   contains its centre. Outside the map the coverage channel is 255 (virtual confinement, paper
-  2.4/3.3) and the other channels 0.
+  2.4/3.3) and the other channels 0. With ``observation.context_window_m`` (not in the paper)
+  each drone has ``C = 6`` channels instead of 4, channel ``C·d + c``: ``c = 4`` the damage
+  prior of the tile's static layers (``Tile.prior``, box-averaged over one context pixel and
+  stored as ``255·sqrt(p)``) and ``c = 5`` coverage, both over the wide ``context_window_m``
+  window, in the same heading-up frame.
 * ``vector``: float32 ``(4N,)``, per drone ``(x / map_w, y / map_h, sin θ, cos θ)``; positions are
   clipped to [0, 1] (only a terminal observation after a border crash needs it).
 
@@ -71,6 +75,7 @@ GRADE_VALUES = (0, 128, 192, 255)
 CRASH_CAUSES = {kernels.CRASH_NONE: "", kernels.CRASH_BORDER: "border",
                 kernels.CRASH_SEPARATION: "separation"}
 CHANNELS = ("dem", "infra", "flood_damage", "coverage")
+CONTEXT_CHANNELS = ("context_prior", "context_coverage")
 # Defaults of the paper (the dataclasses are frozen, so sharing one instance is safe).
 DEFAULT_FLEET, DEFAULT_SENSOR, DEFAULT_OBSERVATION = Fleet(), Sensor(), Observation()
 DEFAULT_REWARD, DEFAULT_SPAWN = Reward(), Spawn()
@@ -89,6 +94,23 @@ def layer_window_m(sensor: Sensor, observation: Observation) -> float:
     camera footprint (the paper) when that is None."""
     window = observation.layer_window_m
     return float(sensor.footprint_m if window is None else window)
+
+
+def context_layer(prior: NDArray[np.floating], step_m: float, res: float) -> NDArray[np.uint8]:
+    """The uint8 context plane of one tile: ``255·sqrt(p̄)``, ``p̄`` the prior averaged over a
+    box of one context pixel (``step_m`` metres), so nearest-neighbour sampling at that step
+    does not alias away small buildings.
+
+    Args:
+        prior: ``(H, W)`` probabilities in [0, 1].
+        step_m: Metres per context crop pixel.
+        res: Metres per grid cell.
+    """
+    from scipy import ndimage
+
+    size = max(1, int(round(step_m / res)))
+    mean = ndimage.uniform_filter(np.asarray(prior, np.float32), size=size, mode="nearest")
+    return np.round(255.0 * np.sqrt(np.clip(mean, 0.0, 1.0))).astype(np.uint8)
 
 
 def _check_tiles(tiles: Sequence[Tile], sensor: Sensor) -> None:
@@ -172,6 +194,9 @@ class FleetSimulator:
         self.crop_px = int(observation.crop_px)
         self.layer_step_m = layer_window_m(sensor, observation) / self.crop_px
         self.cov_step_m = observation.coverage_window_m / self.crop_px
+        self.channels_per_drone = observation.channels_per_drone
+        self.context_step_m = (0.0 if observation.context_window_m is None
+                               else observation.context_window_m / self.crop_px)
         self.half_m = 0.5 * sensor.footprint_m
         self.speed = float(fleet.speed_mps)
         self.yaw_rate = math.radians(fleet.yaw_rate_dps)
@@ -195,6 +220,16 @@ class FleetSimulator:
                                                    reward.target_min_grade)
             self.n_target[t] = int((tile.damage >= reward.target_min_grade).sum())
             self.n_flood[t] = int((tile.flood > 0).sum())
+        self.context = kernels.NO_CONTEXT
+        if self.context_step_m > 0.0:
+            self.context = np.empty((n_t, h, w), np.uint8)
+            for t, tile in enumerate(self.tiles):
+                if tile.prior is None or tile.prior.shape != (h, w):
+                    raise ValueError(
+                        f"tile {tile.tile_id}: observation.context_window_m needs the tile's "
+                        f"damage prior (Tile.prior, {h}×{w}); attach one with "
+                        "floodrl.experiment.context.attach_prior")
+                self.context[t] = context_layer(tile.prior, self.context_step_m, self.res)
 
         e = n_envs
         self.poses = np.zeros((e, n, 3), np.float64)
@@ -222,12 +257,12 @@ class FleetSimulator:
 
     # ---- spaces -------------------------------------------------------------------------------
     def observation_space(self) -> spaces.Dict:
-        """``Dict(image=Box(0, 255, (4N, P, P), uint8), vector=Box((4N,), float32))``."""
-        n, p = self.n_drones, self.crop_px
+        """``Dict(image=Box(0, 255, (C·N, P, P), uint8), vector=Box((4N,), float32))``."""
+        n, p, per = self.n_drones, self.crop_px, self.channels_per_drone
         low = np.tile(np.array([0.0, 0.0, -1.0, -1.0], np.float32), n)
         high = np.ones(4 * n, np.float32)
         return spaces.Dict({
-            "image": spaces.Box(0, 255, (4 * n, p, p), np.uint8),
+            "image": spaces.Box(0, 255, (per * n, p, p), np.uint8),
             "vector": spaces.Box(low, high, (4 * n,), np.float32),
         })
 
@@ -323,7 +358,7 @@ class FleetSimulator:
 
         Args:
             actions: ``(E, N)`` int64 in {0, 1, 2}.
-            image: Optional ``(E, 4N, P, P)`` uint8 buffer: when given (with ``vector``), the
+            image: Optional ``(E, C·N, P, P)`` uint8 buffer: when given (with ``vector``), the
                 observations after the decision are written in the same Numba call.
             vector: Optional ``(E, 4N)`` float32 buffer.
 
@@ -343,7 +378,7 @@ class FleetSimulator:
             kernels.step_batch(*args)
         else:
             kernels.step_render_batch(*args, self.layers, self.layer_step_m, self.cov_step_m,
-                                      image)
+                                      image, self.context, self.context_step_m)
             if vector is not None:
                 self._fill_vector(self.all_envs, vector)
         self.counts += self.gains
@@ -359,10 +394,11 @@ class FleetSimulator:
 
     def render_obs(self, envs: NDArray[np.int64], image: NDArray[np.uint8],
                    vector: NDArray[np.float32]) -> None:
-        """Write the observations of ``envs`` into ``image`` ``(M, 4N, P, P)`` and ``vector``
+        """Write the observations of ``envs`` into ``image`` ``(M, C·N, P, P)`` and ``vector``
         ``(M, 4N)``."""
         kernels.render_batch(self.poses, envs, self.cov, self.env_tile, self.layers,
-                             self.layer_step_m, self.cov_step_m, self.half_m, self.res, image)
+                             self.layer_step_m, self.cov_step_m, self.half_m, self.res, image,
+                             self.context, self.context_step_m)
         self._fill_vector(envs, vector)
 
     def _fill_vector(self, envs: NDArray[np.int64], vector: NDArray[np.float32]) -> None:
@@ -376,7 +412,7 @@ class FleetSimulator:
     def empty_obs(self, n: int) -> dict[str, NDArray[Any]]:
         """Uninitialised observation buffers for ``n`` envs."""
         p = self.crop_px
-        return {"image": np.empty((n, 4 * self.n_drones, p, p), np.uint8),
+        return {"image": np.empty((n, self.channels_per_drone * self.n_drones, p, p), np.uint8),
                 "vector": np.empty((n, 4 * self.n_drones), np.float32)}
 
     def new_obs(self, envs: NDArray[np.int64]) -> dict[str, NDArray[Any]]:

@@ -38,6 +38,7 @@ TARGET_DESTROYED = 4
 
 # Values written into the coverage grid and the coverage channel.
 COVERED = 255
+NO_CONTEXT = np.zeros((1, 1, 1), np.uint8)  # the context argument when there is none
 
 
 @njit(cache=True)
@@ -415,12 +416,13 @@ def _crop_layers(lay: NDArray[np.uint8], frame: tuple[float, float, float, float
 
 
 @njit(cache=True)
-def _crop_coverage(grid: NDArray[np.uint8],
-                   frame: tuple[float, float, float, float, float, float],
-                   o3: NDArray[np.uint8]) -> None:
+def _crop_plane(grid: NDArray[np.uint8],
+                frame: tuple[float, float, float, float, float, float],
+                o: NDArray[np.uint8], fill: int) -> None:
+    """Nearest-neighbour crop of one ``(H, W)`` plane; ``fill`` outside the map."""
     row0, col0, dri, dci, drj, dcj = frame
     h_px, w_px = grid.shape
-    p = o3.shape[0]
+    p = o.shape[0]
     for i in range(p):
         ri = row0 + i * dri
         ci = col0 + i * dci
@@ -431,11 +433,11 @@ def _crop_coverage(grid: NDArray[np.uint8],
         if j0 > j1:
             j0, j1 = p, p - 1
         for j in range(j0):
-            o3[i, j] = COVERED
+            o[i, j] = fill
         for j in range(j0, j1 + 1):
-            o3[i, j] = grid[int(ri + j * drj), int(ci + j * dcj)]
+            o[i, j] = grid[int(ri + j * drj), int(ci + j * dcj)]
         for j in range(j1 + 1, p):
-            o3[i, j] = COVERED
+            o[i, j] = fill
 
 
 @njit(cache=True)
@@ -450,11 +452,14 @@ def _render_env(
     cov_step_m: float,
     half_m: float,
     res: float,
+    context: NDArray[np.uint8],
+    context_step_m: float,
     out: NDArray[np.uint8],
 ) -> None:
     """Render env ``e`` into ``out[m]`` (see :func:`render_batch`)."""
     map_h = cov.shape[1] * res
     p = out.shape[2]
+    per = out.shape[1] // poses.shape[1]
     lo, hi = footprint_crop_range(p, layer_step_m, half_m)
     lay = layers[env_tile[e]]
     grid = cov[e]
@@ -463,10 +468,15 @@ def _render_env(
         y = poses[e, d, 1]
         c = math.cos(poses[e, d, 2])
         s = math.sin(poses[e, d, 2])
+        k = per * d
         frame = _crop_frame(x, y, c, s, layer_step_m, res, map_h, p)
-        _crop_layers(lay, frame, out[m, 4 * d], out[m, 4 * d + 1], out[m, 4 * d + 2], lo, hi)
+        _crop_layers(lay, frame, out[m, k], out[m, k + 1], out[m, k + 2], lo, hi)
         frame = _crop_frame(x, y, c, s, cov_step_m, res, map_h, p)
-        _crop_coverage(grid, frame, out[m, 4 * d + 3])
+        _crop_plane(grid, frame, out[m, k + 3], COVERED)
+        if context_step_m > 0.0:
+            frame = _crop_frame(x, y, c, s, context_step_m, res, map_h, p)
+            _crop_plane(context[env_tile[e]], frame, out[m, k + 4], 0)
+            _crop_plane(grid, frame, out[m, k + 5], COVERED)
 
 
 @njit(cache=True)
@@ -481,15 +491,19 @@ def render_batch(
     half_m: float,
     res: float,
     out: NDArray[np.uint8],
+    context: NDArray[np.uint8],
+    context_step_m: float,
 ) -> None:
     """Render the egocentric image observation of the envs ``env_idx``.
 
-    Per drone ``d`` four channels ``4d + 0..3``: DEM, infrastructure, flood/damage (from
+    Per drone ``d`` four channels ``C·d + 0..3``: DEM, infrastructure, flood/damage (from
     ``layers[..., 0..2]``, ``layer_step_m`` metres per pixel) and coverage (from ``cov``,
-    ``cov_step_m`` metres per pixel). Each ``P × P`` crop is centred on the drone and rotated so
-    its heading points up: pixel ``(i, j)`` (row ``i`` from the top, column ``j`` from the left)
-    samples the world point ``pos + f·h + u·r`` with forward offset ``f = (P/2 − i − ½)·step``,
-    rightward offset ``u = (j + ½ − P/2)·step``, heading ``h = (cos θ, sin θ)`` and right vector
+    ``cov_step_m`` metres per pixel); with ``context_step_m > 0`` two more, ``C·d + 4`` the
+    context layer (``context``, 0 outside the map) and ``C·d + 5`` coverage again, both at
+    ``context_step_m`` metres per pixel (``C = out.shape[1] / N``, 4 or 6). Each ``P × P``
+    crop is centred on the drone and rotated so its heading points up: pixel ``(i, j)`` (row
+    ``i`` from the top, column ``j`` from the left) samples the world point ``pos + f·h + u·r``
+    with forward offset ``f = (P/2 − i − ½)·step``, rightward offset ``u = (j + ½ − P/2)·step``, heading ``h = (cos θ, sin θ)`` and right vector
     ``r = (sin θ, −cos θ)``. Sampling is nearest-neighbour (the cell that contains the point).
     Outside the map: layers 0, coverage ``COVERED`` (the virtual confinement).
 
@@ -505,11 +519,14 @@ def render_batch(
             take the flood-only layer in the flood/damage channel
             (:func:`footprint_crop_range`).
         res: Cell size of the grids, metres.
-        out: ``(M, 4N, P, P)`` uint8, written.
+        out: ``(M, C·N, P, P)`` uint8, written.
+        context: ``(T, H, W)`` uint8 context layer per tile (any 3-D uint8 array when
+            unused, e.g. :data:`NO_CONTEXT`).
+        context_step_m: Metres per crop pixel of the context channels; 0 = none.
     """
     for m in range(env_idx.shape[0]):
         _render_env(env_idx[m], m, poses, cov, env_tile, layers, layer_step_m, cov_step_m, half_m,
-                    res, out)
+                    res, context, context_step_m, out)
 
 
 @njit(cache=True)
@@ -536,17 +553,19 @@ def step_render_batch(
     layer_step_m: float,
     cov_step_m: float,
     out: NDArray[np.uint8],
+    context: NDArray[np.uint8],
+    context_step_m: float,
 ) -> None:
     """:func:`step_batch` then :func:`render_batch` of every env, env by env.
 
     Rendering an env right after stepping it reuses its coverage grid while it is in cache.
-    ``out`` is ``(E, 4N, P, P)``; the other arguments are those of the two kernels.
+    ``out`` is ``(E, C·N, P, P)``; the other arguments are those of the two kernels.
     """
     for e in range(poses.shape[0]):
         _step_env(e, poses, actions, cov, env_tile, targets, t_phys, traj, sep_stats, gains, crash,
                   n_phys_max, action_repeat, speed, yaw_rate, dt, half_m, res, min_sep)
         _render_env(e, e, poses, cov, env_tile, layers, layer_step_m, cov_step_m, half_m, res,
-                    out)
+                    context, context_step_m, out)
 
 
 def target_codes(

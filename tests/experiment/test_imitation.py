@@ -92,3 +92,22 @@ def test_training_starts_from_the_cloned_teacher(tmp_path: Path) -> None:
     report = json.loads((tmp_path / "ckpt" / "state.json").read_text())["imitation"]
     assert report["teacher"] == "greedy" and report["decisions"] > 0
     assert len(report["history"]) == 2
+
+
+def test_dagger_labels_the_states_the_pilot_flies() -> None:
+    # The pilot flies everything straight, the teacher labels drone 0 "left": the recorded
+    # actions are the teacher's, the states the pilot's (drone 0 never turns).
+    class _Straight:
+        def predict(self, obs: dict[str, np.ndarray], **_: Any) -> tuple[np.ndarray, None]:
+            return np.ones((len(obs["vector"]), 3), np.int64), None
+
+    tiles = [make_tile("village", size_px=TILE_PX, seed=1)]
+    params = _params()
+    demos = collect_demonstrations(tiles, lambda bank: _Turner(), 2, params, seed=0, n_envs=2,
+                                   pilot=_Straight())
+    assert (demos.actions[:, 0] == 0).all()
+    # Straight flight keeps each drone's heading: drone 0 has one heading per episode.
+    headings = np.round(np.arctan2(demos.vector[:, 2], demos.vector[:, 3]), 4)
+    assert len(demos) > 2 and len(np.unique(headings)) <= 2
+    both = demos + demos
+    assert len(both) == 2 * len(demos) and both.episodes == 2 * demos.episodes

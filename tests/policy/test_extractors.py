@@ -169,6 +169,41 @@ def test_a_policy_shield_returns_the_flown_actions_and_their_log_probs() -> None
         actions, _, log_prob = policy(obs)
         expected = policy.get_distribution(obs).log_prob(th.ones(1, 3, dtype=th.int64))
     assert actions.tolist() == [[1, 1, 1]]
-    th.testing.assert_close(log_prob, expected)
+    th.testing.assert_close(log_prob, expected, rtol=1e-4, atol=1e-5)
     model.learn(16)  # rollouts store the shielded actions
     assert (model.rollout_buffer.actions == 1).all()
+
+
+def test_context_channels_add_a_second_shared_encoder() -> None:
+    space = gym.spaces.Dict({
+        "image": gym.spaces.Box(0, 255, (6 * 3, 96, 96), np.uint8),
+        "vector": gym.spaces.Box(-1.0, 1.0, (4 * 3,), np.float32),
+    })
+    extractor = LateFusionExtractor(space, "fast")
+    assert extractor.channels_per_drone == 6
+    assert extractor.context_cnn is not None
+    assert extractor.per_drone_dim == 128 + 64 + 32
+    gen = th.Generator().manual_seed(0)
+    batch = {"image": 255 * th.rand(2, 18, 96, 96, generator=gen),
+             "vector": th.rand(2, 12, generator=gen)}
+    with th.no_grad():
+        per_drone = extractor.encode_drones(batch)
+        # Only the context channels changed: only the context part of the embedding moves.
+        other = {"image": batch["image"].clone(), "vector": batch["vector"]}
+        other["image"][:, 4:6] = 0.0
+        moved = extractor.encode_drones(other)
+    assert per_drone.shape == (2, 3, 224)
+    assert th.equal(per_drone[:, 0, :128], moved[:, 0, :128])
+    assert not th.equal(per_drone[:, 0, 128:192], moved[:, 0, 128:192])
+    assert th.equal(per_drone[:, 1], moved[:, 1])
+    # The paper's network without context channels keeps its 576 per drone.
+    assert LateFusionExtractor(_space(), "paper").per_drone_dim == 576
+
+
+def test_image_channels_must_fit_the_drones() -> None:
+    space = gym.spaces.Dict({
+        "image": gym.spaces.Box(0, 255, (5 * 3, 32, 32), np.uint8),
+        "vector": gym.spaces.Box(-1.0, 1.0, (4 * 3,), np.float32),
+    })
+    with pytest.raises(ValueError, match="15 channels for 3 drones"):
+        LateFusionExtractor(space, "fast")

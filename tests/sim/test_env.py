@@ -369,3 +369,30 @@ def test_bad_input_errors(empty: Tile) -> None:
     _raises_one_line("differs", lambda: FleetCoverageEnv([empty, make_tile("empty", 300)]))
     _raises_one_line("render_mode", lambda: FleetCoverageEnv([empty], render_mode="human"))
     assert issubclass(ConfigError, ValueError)
+
+
+def test_context_channels_show_the_prior_over_the_wide_window() -> None:
+    # A prior of 1 in the west half: heading north from the centre, the context prior is
+    # 255 on the left of the crop and 0 on the right; 0 (and coverage 255) off the map.
+    tile = make_tile("empty", seed=0)
+    prior = np.zeros(tile.shape, np.float32)
+    prior[:, : tile.shape[1] // 2] = 1.0
+    tile = dataclasses.replace(tile, prior=prior)
+    env = FleetCoverageEnv([tile], fleet=Fleet(n_drones=2),
+                           observation=Observation(context_window_m=2400.0))
+    obs, _ = env.reset(seed=0, options={"poses": np.array([[500.0, 500.0, math.pi / 2],
+                                                             [700.0, 500.0, math.pi / 2]])})
+    assert obs["image"].shape == (12, 96, 96)
+    assert env.observation_space["image"].shape == (12, 96, 96)
+    context = obs["image"][4]  # drone 0: 25 m per pixel, the tile spans rows/cols 28..67
+    assert context[48, 30] == 255 and context[48, 60] == 0
+    assert context[5, 5] == 0 and obs["image"][5][5, 5] == 255  # outside the map
+    assert obs["image"][5][48, 48] == 255  # the start footprint is covered
+    # Drone 1's own four channels come after drone 0's six.
+    np.testing.assert_array_equal(obs["image"][6:10].shape, (4, 96, 96))
+
+
+def test_context_channels_need_a_prior() -> None:
+    _raises_one_line("Tile.prior", lambda: FleetCoverageEnv(
+        [make_tile("empty", seed=0)], observation=Observation(context_window_m=2400.0)))
+    _raises_one_line("context_window_m", lambda: Observation(context_window_m=-1.0))
