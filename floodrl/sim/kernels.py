@@ -503,8 +503,8 @@ def render_batch(
     ``context_step_m`` metres per pixel (``C = out.shape[1] / N``, 4 or 6). Each ``P × P``
     crop is centred on the drone and rotated so its heading points up: pixel ``(i, j)`` (row
     ``i`` from the top, column ``j`` from the left) samples the world point ``pos + f·h + u·r``
-    with forward offset ``f = (P/2 − i − ½)·step``, rightward offset ``u = (j + ½ − P/2)·step``, heading ``h = (cos θ, sin θ)`` and right vector
-    ``r = (sin θ, −cos θ)``. Sampling is nearest-neighbour (the cell that contains the point).
+    with forward offset ``f = (P/2 − i − ½)·step``, rightward offset ``u = (j + ½ −
+    P/2)·step``, heading ``h = (cos θ, sin θ)`` and right vector ``r = (sin θ, −cos θ)``. Sampling is nearest-neighbour (the cell that contains the point).
     Outside the map: layers 0, coverage ``COVERED`` (the virtual confinement).
 
     Args:
