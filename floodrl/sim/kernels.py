@@ -498,14 +498,15 @@ def render_batch(
 
     Per drone ``d`` four channels ``C·d + 0..3``: DEM, infrastructure, flood/damage (from
     ``layers[..., 0..2]``, ``layer_step_m`` metres per pixel) and coverage (from ``cov``,
-    ``cov_step_m`` metres per pixel); with ``context_step_m > 0`` two more, ``C·d + 4`` the
-    context layer (``context``, 0 outside the map) and ``C·d + 5`` coverage again, both at
-    ``context_step_m`` metres per pixel (``C = out.shape[1] / N``, 4 or 6). Each ``P × P``
-    crop is centred on the drone and rotated so its heading points up: pixel ``(i, j)`` (row
-    ``i`` from the top, column ``j`` from the left) samples the world point ``pos + f·h + u·r``
-    with forward offset ``f = (P/2 − i − ½)·step``, rightward offset ``u = (j + ½ −
-    P/2)·step``, heading ``h = (cos θ, sin θ)`` and right vector ``r = (sin θ, −cos θ)``. Sampling is nearest-neighbour (the cell that contains the point).
-    Outside the map: layers 0, coverage ``COVERED`` (the virtual confinement).
+    ``cov_step_m`` metres per pixel); with ``context_step_m > 0`` two more, ``C·d + 4`` the context
+    layer (``context``, 0 outside the map) and ``C·d + 5`` coverage again, both at
+    ``context_step_m`` metres per pixel (``C = out.shape[1] / N``, 4 or 6). Each ``P × P`` crop is
+    centred on the drone and rotated so its heading points up: pixel ``(i, j)`` (row ``i`` from the
+    top, column ``j`` from the left) samples the world point ``pos + f·h + u·r`` with forward
+    offset ``f = (P/2 − i − ½)·step``, rightward offset ``u = (j + ½ − P/2)·step``, heading ``h =
+    (cos θ, sin θ)`` and right vector ``r = (sin θ, −cos θ)``. Sampling is nearest-neighbour (the
+    cell that contains the point). Outside the map: layers 0, coverage ``COVERED`` (the virtual
+    confinement).
 
     Args:
         poses: ``(E, N, 3)`` float64 poses.
