@@ -41,7 +41,8 @@ class Demonstrations:
     """Observations and the teacher's actions.
 
     Attributes:
-        image: ``(M, 4N, P, P)`` uint8 egocentric crops.
+        image: ``(M, C·N, P', P')`` uint8 egocentric crops (``P'`` = ``P``, or the policy's
+            input size when recorded with ``resample``).
         vector: ``(M, 4N)`` float32 kinematic vectors.
         actions: ``(M, N)`` int64 joint actions (0 left, 1 straight, 2 right).
         episodes: Number of episodes recorded.
@@ -67,7 +68,9 @@ class Demonstrations:
 
 def collect_demonstrations(tiles: Sequence[Tile], teacher: Teacher, n_episodes: int,
                            params: Params, seed: int, n_envs: int = 16,
-                           pilot: Any = None) -> Demonstrations:
+                           pilot: Any = None,
+                           resample: Callable[[th.Tensor], th.Tensor] | None = None
+                           ) -> Demonstrations:
     """Fly ``teacher`` (or ``pilot``) for ``n_episodes`` episodes on ``tiles`` (drawn
     uniformly, with ``spawn.train`` spawns) and record every decision with the teacher's action.
 
@@ -84,6 +87,10 @@ def collect_demonstrations(tiles: Sequence[Tile], teacher: Teacher, n_episodes: 
         pilot: Optional controller with SB3's batched ``predict`` (the clone, for DAgger):
             it flies (stochastically), while the teacher, fed the same observations, only
             labels.
+        resample: Optional map of a ``(M, C·N, P, P)`` uint8 image batch to the policy's input
+            size (:meth:`floodrl.policy.extractors.LateFusionExtractor.resample`): the
+            demonstrations are stored that small (a ninth of the memory for the fast network)
+            and the cloning skips resampling them every epoch.
 
     Returns:
         The demonstrations.
@@ -122,7 +129,11 @@ def collect_demonstrations(tiles: Sequence[Tile], teacher: Teacher, n_episodes: 
             if pilot is not None:
                 flown = np.asarray(pilot.predict(batch, deterministic=False)[0], dtype=np.int64)
             live = np.flatnonzero(~done)
-            images.append(batch["image"][live])
+            image = batch["image"][live]
+            if resample is not None:
+                with th.no_grad():
+                    image = resample(th.as_tensor(image)).numpy()
+            images.append(image)
             vectors.append(batch["vector"][live])
             actions.append(act[live])
             for i in live:

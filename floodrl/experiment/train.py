@@ -41,7 +41,7 @@ from floodrl.experiment.augment import augment
 from floodrl.experiment.evaluate import Predictor, run_episodes
 from floodrl.experiment.stats import mean_ci
 from floodrl.experiment.tracking import MlflowWriter, log_metrics, write_json_atomic
-from floodrl.policy import FleetPolicy, policy_kwargs
+from floodrl.policy import FleetPolicy, LateFusionExtractor, policy_kwargs
 from floodrl.tile import Tile
 
 if TYPE_CHECKING:
@@ -474,8 +474,11 @@ def _imitate(model: PPO, train_tiles: Sequence[Tile], params: Params,
     tiles = training_tile_list(train_tiles, dataclasses.replace(
         params, train=dataclasses.replace(cfg, augment="none")))
     started = time.perf_counter()
+    extractor = model.policy.features_extractor
+    # Demonstrations stored at the network's input size: the same values, far less memory.
+    resample = extractor.resample if isinstance(extractor, LateFusionExtractor) else None
     demos = collect_demonstrations(tiles, teacher, cfg.imitation_episodes, params, cfg.seed,
-                                   cfg.n_envs)
+                                   cfg.n_envs, resample=resample)
     epochs_done = 0
 
     def show(epoch: int, loss: float, accuracy: float) -> None:
@@ -489,7 +492,8 @@ def _imitate(model: PPO, train_tiles: Sequence[Tile], params: Params,
     for round_ in range(cfg.dagger_rounds):
         epochs_done += cfg.imitation_epochs
         flown = collect_demonstrations(tiles, teacher, cfg.dagger_episodes, params,
-                                       cfg.seed + 1 + round_, cfg.n_envs, pilot=model)
+                                       cfg.seed + 1 + round_, cfg.n_envs, pilot=model,
+                                       resample=resample)
         demos = demos + flown
         history += clone_behaviour(model.policy, demos, cfg.imitation_epochs,
                                    params.ppo.batch_size, cfg.imitation_lr, cfg.seed + 1 + round_,

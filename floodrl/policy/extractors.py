@@ -180,6 +180,22 @@ class LateFusionExtractor(BaseFeaturesExtractor):
         self.fleet_dim = self.n_drones * self.per_drone_dim
         self.fusion, _ = _mlp(spec.fusion_hidden, self.fleet_dim)
 
+    def resample(self, image: th.Tensor) -> th.Tensor:
+        """``(B, C·N, H, W)`` images resampled to ``spec.input_px`` (unchanged if already so).
+
+        Every channel is resampled on its own, so resampling a batch ahead of time (as the
+        behaviour cloning does with its demonstrations) gives the very values the forward pass
+        would compute.
+        """
+        size = self.spec.input_px
+        if tuple(image.shape[-2:]) == (size, size):
+            return image
+        # Antialiased (a triangle filter as wide as the scale factor) keeps a small target
+        # visible as a fraction instead of dropping it; on uint8 input torch does it ten times
+        # faster than converting to float first.
+        return F.interpolate(image, size=(size, size), mode="bilinear", antialias=True,
+                             align_corners=False)
+
     def encode_drones(self, observations: dict[str, th.Tensor]) -> th.Tensor:
         """Per-drone embeddings before fusion.
 
@@ -190,16 +206,9 @@ class LateFusionExtractor(BaseFeaturesExtractor):
         Returns:
             ``(B, N, per_drone_dim)`` float tensor.
         """
-        image = observations["image"]
+        image = self.resample(observations["image"])
         batch = image.shape[0]
         crops = image.reshape(batch * self.n_drones, self.channels_per_drone, *image.shape[-2:])
-        size = self.spec.input_px
-        if crops.shape[-2:] != (size, size):
-            # Antialiased (a triangle filter as wide as the scale factor) keeps a small target
-            # visible as a fraction instead of dropping it; on uint8 input torch does it ten
-            # times faster than converting to float first.
-            crops = F.interpolate(crops, size=(size, size), mode="bilinear", antialias=True,
-                                  align_corners=False)
         scaled = crops.float() * self.image_scale
         parts = [self.cnn_head(self.cnn(scaled[:, :CHANNELS_PER_DRONE]))]
         if self.context_cnn is not None:

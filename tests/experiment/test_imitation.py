@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+import torch as th
 from stable_baselines3 import PPO
 
 from floodrl.config import ConfigError, Params, Ppo, Train, from_dict
@@ -111,3 +112,22 @@ def test_dagger_labels_the_states_the_pilot_flies() -> None:
     assert len(demos) > 2 and len(np.unique(headings)) <= 2
     both = demos + demos
     assert len(both) == 2 * len(demos) and both.episodes == 2 * demos.episodes
+
+
+def test_demonstrations_stored_at_the_input_size_give_the_same_features() -> None:
+    tiles = [make_tile("village", size_px=TILE_PX, seed=1)]
+    params = _params()
+    env = make_training_env(tiles, params, seed=0)
+    model = PPO(FleetPolicy, env, n_steps=32, batch_size=64, device="cpu",
+                policy_kwargs=policy_kwargs("fast"))
+    extractor = model.policy.features_extractor
+    full = collect_demonstrations(tiles, lambda bank: _Turner(), 1, params, seed=0, n_envs=1)
+    small = collect_demonstrations(tiles, lambda bank: _Turner(), 1, params, seed=0, n_envs=1,
+                                   resample=extractor.resample)
+    assert small.image.shape[-2:] == (32, 32) and small.image.dtype == np.uint8
+    with th.no_grad():
+        a = extractor({"image": th.as_tensor(full.image[:5]),
+                       "vector": th.as_tensor(full.vector[:5])})
+        b = extractor({"image": th.as_tensor(small.image[:5]),
+                       "vector": th.as_tensor(small.vector[:5])})
+    th.testing.assert_close(a, b)
