@@ -67,7 +67,7 @@ class Demonstrations:
 
 
 def collect_demonstrations(tiles: Sequence[Tile], teacher: Teacher, n_episodes: int,
-                           params: Params, seed: int, n_envs: int = 16,
+                           params: Params, seed: int, n_envs: int = 4,
                            pilot: Any = None,
                            resample: Callable[[th.Tensor], th.Tensor] | None = None
                            ) -> Demonstrations:
@@ -75,7 +75,9 @@ def collect_demonstrations(tiles: Sequence[Tile], teacher: Teacher, n_episodes: 
     uniformly, with ``spawn.train`` spawns) and record every decision with the teacher's action.
 
     Args:
-        tiles: Tiles to draw from (the training split; repeat a tile to weight it).
+        tiles: Tiles to draw from (the training split; repeat a tile to weight it). Each env
+            of the bank holds one copy of every *distinct* tile (by ``tile_id``), and an
+            episode's tile is drawn with the repetition counts as weights.
         teacher: A factory taking the bank of environments and returning a controller with
             SB3's batched ``predict`` (e.g. a factory of
             :func:`floodrl.experiment.baselines.baseline_methods`).
@@ -83,7 +85,8 @@ def collect_demonstrations(tiles: Sequence[Tile], teacher: Teacher, n_episodes: 
         params: Environment sections (``fleet``, ``sensor``, ``observation``, ``reward``,
             ``spawn``).
         seed: Seed of the tile draws and spawns.
-        n_envs: Environments flown side by side.
+        n_envs: Environments flown side by side (each holds the tiles' layers: keep it small
+            for hundreds of augmented tiles; the planners decide env by env anyway).
         pilot: Optional controller with SB3's batched ``predict`` (the clone, for DAgger):
             it flies (stochastically), while the teacher, fed the same observations, only
             labels.
@@ -104,7 +107,13 @@ def collect_demonstrations(tiles: Sequence[Tile], teacher: Teacher, n_episodes: 
         raise ValueError("imitation: needs at least one tile and one episode")
     started = time.perf_counter()
     n_envs = max(1, min(n_envs, n_episodes))
-    bank = [FleetCoverageEnv(list(tiles), fleet=params.fleet, sensor=params.sensor,
+    index = {tile.tile_id: i for i, tile in reversed(list(enumerate(tiles)))}
+    order = sorted(index.values())
+    distinct = [tiles[i] for i in order]
+    slot = {tiles[i].tile_id: k for k, i in enumerate(order)}
+    weights = np.bincount([slot[t.tile_id] for t in tiles], minlength=len(distinct))
+    weights = weights / weights.sum()
+    bank = [FleetCoverageEnv(distinct, fleet=params.fleet, sensor=params.sensor,
                              observation=params.observation, reward=params.reward,
                              spawn=params.spawn, spawn_mode=params.spawn.train)
             for _ in range(n_envs)]
@@ -115,7 +124,9 @@ def collect_demonstrations(tiles: Sequence[Tile], teacher: Teacher, n_episodes: 
     rng = np.random.default_rng(seed)
     rounds = -(-n_episodes // n_envs)
     for _ in range(rounds):
-        obs = [env.reset(seed=int(rng.integers(2**31)))[0] for env in bank]
+        obs = [env.reset(seed=int(rng.integers(2**31)),
+                         options={"tile_index": int(rng.choice(len(distinct), p=weights))})[0]
+               for env in bank]
         done = np.zeros(n_envs, dtype=bool)
         start = np.ones(n_envs, dtype=bool)
         state: Any = None

@@ -469,16 +469,15 @@ def _imitate(model: PPO, train_tiles: Sequence[Tile], params: Params,
     cfg = params.train
     if teacher is None:
         raise ValueError(f"train.imitation={cfg.imitation!r}: no teacher was given")
-    # Damaged tiles weighted as in PPO, but not augmented: the teacher's prior map is
-    # computed once per distinct tile.
-    tiles = training_tile_list(train_tiles, dataclasses.replace(
-        params, train=dataclasses.replace(cfg, augment="none")))
+    # The tiles PPO trains on (damaged ones repeated, dihedral variants): demonstrations
+    # from the few damaged tiles in one orientation only taught the clone where damage lay.
+    tiles = training_tile_list(train_tiles, params)
     started = time.perf_counter()
     extractor = model.policy.features_extractor
     # Demonstrations stored at the network's input size: the same values, far less memory.
     resample = extractor.resample if isinstance(extractor, LateFusionExtractor) else None
     demos = collect_demonstrations(tiles, teacher, cfg.imitation_episodes, params, cfg.seed,
-                                   cfg.n_envs, resample=resample)
+                                   resample=resample)
     epochs_done = 0
 
     def show(epoch: int, loss: float, accuracy: float) -> None:
@@ -492,7 +491,7 @@ def _imitate(model: PPO, train_tiles: Sequence[Tile], params: Params,
     for round_ in range(cfg.dagger_rounds):
         epochs_done += cfg.imitation_epochs
         flown = collect_demonstrations(tiles, teacher, cfg.dagger_episodes, params,
-                                       cfg.seed + 1 + round_, cfg.n_envs, pilot=model,
+                                       cfg.seed + 1 + round_, pilot=model,
                                        resample=resample)
         demos = demos + flown
         history += clone_behaviour(model.policy, demos, cfg.imitation_epochs,
