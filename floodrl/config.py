@@ -244,9 +244,10 @@ class Observation:
             footprint (the paper: 192 m at 2 m per pixel). Wider, the ring outside the footprint
             shows the static priors and the flood extent but no damage grades.
         context_window_m: Side of a second, coarse window per drone, metres; None = none (the
-            paper). With it every drone gets two more channels over this window: the damage
-            prior of the tile's static layers (``Tile.prior``) and the coverage history, so
-            damage-prone areas beyond the crops can be seen.
+            paper). With it every drone gets three more channels: the damage prior of the
+            tile's static layers (``Tile.prior``) over the layer window, and the prior and the
+            coverage history over this window, so damage-prone areas beyond the crops can be
+            seen.
     """
 
     crop_px: int = 96
@@ -264,8 +265,9 @@ class Observation:
 
     @property
     def channels_per_drone(self) -> int:
-        """Image channels per drone: 4, or 6 with the context window."""
-        return 4 if self.context_window_m is None else 6
+        """Image channels per drone: 4, or 7 with the context window (the damage prior over
+        the layer window, and the prior and coverage over the context window)."""
+        return 4 if self.context_window_m is None else 7
 
 
 @dataclass(frozen=True)

@@ -1,11 +1,12 @@
 """The agent's context channels: a damage prior over a wide window (not in the paper).
 
-With ``observation.context_window_m`` set, every drone's observation carries two more channels
-(:mod:`floodrl.sim.env`): the damage prior of the tile's static layers and the coverage history,
-over a window wide enough to see the whole tile. The prior is the same model the prior-based
-baselines use (:mod:`floodrl.experiment.prior_model`), fitted on the training tiles only by the
-``train`` stage and saved beside the agent (``models/prior.pkl``), so that evaluation and the
-figures show the agent exactly the maps it was trained with.
+With ``observation.context_window_m`` set, every drone's observation carries three more
+channels (:mod:`floodrl.sim.env`): the damage prior of the tile's static layers over the layer
+window, and the prior and the coverage history over a window wide enough to see the whole
+tile. The prior is the same model the prior-based baselines use
+(:mod:`floodrl.experiment.prior_model`), fitted on the training tiles only by the ``train``
+stage and saved beside the agent (``models/prior.pkl``), so that evaluation and the figures
+show the agent exactly the maps it was trained with.
 """
 
 from __future__ import annotations

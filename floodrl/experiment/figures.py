@@ -119,8 +119,8 @@ def fig2_observation(tile: Tile, params: Params, seed: int, path: Path, dpi: int
     The coverage channel spans ``observation.coverage_window_m``, the other three the layer
     window (``observation.layer_window_m``, by default the camera footprint); the yellow dotted
     squares mark the camera footprint on every channel that is wider than it. With
-    ``observation.context_window_m`` two more panels show the context channels (damage prior
-    and coverage over that window).
+    ``observation.context_window_m`` three more panels show the context channels (the damage
+    prior over the layer window, and the prior and coverage over the context window).
     """
     from floodrl.sim.env import layer_window_m
 
@@ -135,12 +135,13 @@ def fig2_observation(tile: Tile, params: Params, seed: int, path: Path, dpi: int
     context_m = params.observation.context_window_m
     titles = ["Terrain (DEM)", "Infrastructure (OSM)", "Flood / damage", "Coverage history"]
     if context_m is not None:
-        titles += [f"Damage prior ({context_m:g} m)", f"Coverage ({context_m:g} m)"]
+        titles += ["Damage prior", f"Damage prior ({context_m:g} m)",
+                   f"Coverage ({context_m:g} m)"]
     fig = Figure(figsize=(3.75 * len(titles), 4))
     axes = fig.subplots(1, len(titles))
     crop = params.observation.crop_px
     for c, (ax, title) in enumerate(zip(axes, titles, strict=True)):
-        ax.imshow(image[c], cmap="magma" if c in (2, 4) else "gray", vmin=0, vmax=255,
+        ax.imshow(image[c], cmap="magma" if c in (2, 4, 5) else "gray", vmin=0, vmax=255,
                   interpolation="nearest")
         ax.set_title(title)
         ax.set_xticks([])
@@ -149,7 +150,7 @@ def fig2_observation(tile: Tile, params: Params, seed: int, path: Path, dpi: int
     footprint = params.sensor.footprint_m
     windows = [layers_m, layers_m, layers_m, params.observation.coverage_window_m]
     if context_m is not None:
-        windows += [context_m, context_m]
+        windows += [layers_m, context_m, context_m]
     for c, window in enumerate(windows):
         if window <= footprint:
             continue

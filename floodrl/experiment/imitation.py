@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 import torch as th
 from numpy.typing import NDArray
+from tqdm import tqdm
 
 from floodrl.config import Params
 from floodrl.tile import Tile
@@ -69,8 +70,8 @@ class Demonstrations:
 def collect_demonstrations(tiles: Sequence[Tile], teacher: Teacher, n_episodes: int,
                            params: Params, seed: int, n_envs: int = 4,
                            pilot: Any = None,
-                           resample: Callable[[th.Tensor], th.Tensor] | None = None
-                           ) -> Demonstrations:
+                           resample: Callable[[th.Tensor], th.Tensor] | None = None,
+                           progress: bool = False) -> Demonstrations:
     """Fly ``teacher`` (or ``pilot``) for ``n_episodes`` episodes on ``tiles`` (drawn
     uniformly, with ``spawn.train`` spawns) and record every decision with the teacher's action.
 
@@ -94,6 +95,7 @@ def collect_demonstrations(tiles: Sequence[Tile], teacher: Teacher, n_episodes: 
             size (:meth:`floodrl.policy.extractors.LateFusionExtractor.resample`): the
             demonstrations are stored that small (a ninth of the memory for the fast network)
             and the cloning skips resampling them every epoch.
+        progress: Show a progress bar of the episodes (stderr).
 
     Returns:
         The demonstrations.
@@ -123,6 +125,8 @@ def collect_demonstrations(tiles: Sequence[Tile], teacher: Teacher, n_episodes: 
     actions: list[NDArray[np.int64]] = []
     rng = np.random.default_rng(seed)
     rounds = -(-n_episodes // n_envs)
+    bar = tqdm(total=rounds * n_envs, unit="episode", disable=not progress,
+               desc="imitation: teacher" if pilot is None else "imitation: DAgger")
     for _ in range(rounds):
         obs = [env.reset(seed=int(rng.integers(2**31)),
                          options={"tile_index": int(rng.choice(len(distinct), p=weights))})[0]
@@ -151,6 +155,8 @@ def collect_demonstrations(tiles: Sequence[Tile], teacher: Teacher, n_episodes: 
                 ob, _, terminated, truncated, _ = bank[i].step(flown[i])
                 obs[i] = ob
                 done[i] = bool(terminated or truncated)
+        bar.update(n_envs)
+    bar.close()
     demos = Demonstrations(image=np.concatenate(images), vector=np.concatenate(vectors),
                            actions=np.concatenate(actions), episodes=rounds * n_envs,
                            seconds=time.perf_counter() - started)

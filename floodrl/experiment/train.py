@@ -477,7 +477,7 @@ def _imitate(model: PPO, train_tiles: Sequence[Tile], params: Params,
     # Demonstrations stored at the network's input size: the same values, far less memory.
     resample = extractor.resample if isinstance(extractor, LateFusionExtractor) else None
     demos = collect_demonstrations(tiles, teacher, cfg.imitation_episodes, params, cfg.seed,
-                                   resample=resample)
+                                   resample=resample, progress=cfg.progress_bar)
     epochs_done = 0
 
     def show(epoch: int, loss: float, accuracy: float) -> None:
@@ -492,7 +492,7 @@ def _imitate(model: PPO, train_tiles: Sequence[Tile], params: Params,
         epochs_done += cfg.imitation_epochs
         flown = collect_demonstrations(tiles, teacher, cfg.dagger_episodes, params,
                                        cfg.seed + 1 + round_, pilot=model,
-                                       resample=resample)
+                                       resample=resample, progress=cfg.progress_bar)
         demos = demos + flown
         history += clone_behaviour(model.policy, demos, cfg.imitation_epochs,
                                    params.ppo.batch_size, cfg.imitation_lr, cfg.seed + 1 + round_,

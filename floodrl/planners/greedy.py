@@ -81,7 +81,7 @@ def _reveal(image: NDArray[np.uint8], poses: NDArray[np.float64], prior: NDArray
     h_px, w_px = seen.shape
     map_h = h_px * res
     p = image.shape[1]
-    per = image.shape[0] // poses.shape[0]  # 4 channels per drone, 6 with context
+    per = image.shape[0] // poses.shape[0]  # 4 channels per drone, 7 with context
     lo, hi = kernels.footprint_crop_range(p, layer_step_m, half_m)
     for d in range(poses.shape[0]):
         c = math.cos(poses[d, 2])

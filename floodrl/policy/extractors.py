@@ -4,8 +4,9 @@ The observation holds, for a fleet of ``N`` drones,
 
 * ``image`` — uint8 ``(C·N, H, W)`` egocentric crops, drone-major: channels ``C·i … C·i+3`` are
   drone ``i``'s terrain, infrastructure, flood/damage and coverage views (``H = W =
-  observation.crop_px``, 96 by default); with ``observation.context_window_m``, ``C = 6`` and
-  channels ``C·i+4``, ``C·i+5`` are its wide context view (damage prior, coverage), which a
+  observation.crop_px``, 96 by default); with ``observation.context_window_m``, ``C = 7``:
+  channel ``C·i+4`` is the damage prior over the layer window, which the first CNN reads with the
+  other four, and ``C·i+5``, ``C·i+6`` are the wide context view (damage prior, coverage), which a
   second small CNN (:data:`CONTEXT_CHANNELS` in, ``LateFusionSpec.context_embed`` out, also
   shared across drones) encodes beside the first. :class:`FleetPolicy` hands it to the extractor as
   uint8, which downsamples it (antialiased, in uint8) and only then scales it to [0, 1]:
@@ -36,6 +37,7 @@ from torch import nn
 
 CHANNELS_PER_DRONE = 4
 CONTEXT_CHANNELS = 2
+CONTEXT_LOCAL_CHANNELS = 1  # the damage prior beside the layers, with context channels
 VECTOR_PER_DRONE = 4
 
 
@@ -117,7 +119,7 @@ class LateFusionExtractor(BaseFeaturesExtractor):
     """Per-drone CNN + kinematic MLP with shared weights, fused across the fleet.
 
     Args:
-        observation_space: ``Dict`` with ``image`` ``(C·N, H, W)`` uint8 (``C`` = 4, or 6
+        observation_space: ``Dict`` with ``image`` ``(C·N, H, W)`` uint8 (``C`` = 4, or 7
             with context channels) and ``vector`` ``(4·N,)`` float32.
         arch: ``"paper"`` or ``"fast"`` (a key of :data:`SPECS`), or a :class:`LateFusionSpec`.
         image_scale: Factor applied to the image after downsampling: ``1/255`` for raw uint8
@@ -126,7 +128,8 @@ class LateFusionExtractor(BaseFeaturesExtractor):
 
     Attributes:
         n_drones: ``N``, from the image's channel count.
-        channels_per_drone: ``C``, 4 or 6.
+        channels_per_drone: ``C``, 4 or 7.
+        local_channels: Channels the first CNN reads per drone, 4 or 5.
         per_drone_dim: Size of one drone's concatenated embedding (576 for the paper's network
             without context channels).
         fleet_dim: ``N · per_drone_dim`` (1,728 for the paper's network and three drones).
@@ -146,9 +149,11 @@ class LateFusionExtractor(BaseFeaturesExtractor):
         self.channels_per_drone = channels // self.n_drones
         self.crop_px = (height, width)
         self.image_scale = float(image_scale)
+        with_context = self.channels_per_drone > CHANNELS_PER_DRONE
+        self.local_channels = CHANNELS_PER_DRONE + (CONTEXT_LOCAL_CHANNELS if with_context else 0)
 
         convs: list[nn.Module] = [
-            nn.Conv2d(CHANNELS_PER_DRONE, spec.stem_channels, kernel_size=5, stride=2, padding=2),
+            nn.Conv2d(self.local_channels, spec.stem_channels, kernel_size=5, stride=2, padding=2),
             nn.ReLU(),
         ]
         in_ch = spec.stem_channels
@@ -162,12 +167,12 @@ class LateFusionExtractor(BaseFeaturesExtractor):
         convs.append(nn.Flatten())
         self.cnn = nn.Sequential(*convs)
         with th.no_grad():
-            dummy = th.zeros(1, CHANNELS_PER_DRONE, spec.input_px, spec.input_px)
+            dummy = th.zeros(1, self.local_channels, spec.input_px, spec.input_px)
             self.cnn_map_dim = int(self.cnn(dummy).shape[1])
         self.cnn_head = nn.Sequential(nn.Linear(self.cnn_map_dim, spec.cnn_embed), nn.ReLU())
         self.context_cnn: nn.Module | None = None
         context_dim = 0
-        if self.channels_per_drone > CHANNELS_PER_DRONE:
+        if with_context:
             self.context_cnn = nn.Sequential(
                 nn.Conv2d(CONTEXT_CHANNELS, 16, kernel_size=5, stride=2, padding=2), nn.ReLU(),
                 nn.Conv2d(16, 32, kernel_size=3, stride=2, padding=1), nn.ReLU(),
@@ -210,9 +215,9 @@ class LateFusionExtractor(BaseFeaturesExtractor):
         batch = image.shape[0]
         crops = image.reshape(batch * self.n_drones, self.channels_per_drone, *image.shape[-2:])
         scaled = crops.float() * self.image_scale
-        parts = [self.cnn_head(self.cnn(scaled[:, :CHANNELS_PER_DRONE]))]
+        parts = [self.cnn_head(self.cnn(scaled[:, :self.local_channels]))]
         if self.context_cnn is not None:
-            parts.append(self.context_cnn(scaled[:, CHANNELS_PER_DRONE:]))
+            parts.append(self.context_cnn(scaled[:, self.local_channels:]))
         parts.append(self.kinematics(
             observations["vector"].float().reshape(batch * self.n_drones, VECTOR_PER_DRONE)))
         return th.cat(parts, dim=1).reshape(batch, self.n_drones, self.per_drone_dim)
@@ -244,10 +249,11 @@ def _check_space(space: gym.Space) -> tuple[gym.spaces.Box, gym.spaces.Box]:
     if values % VECTOR_PER_DRONE or values == 0:
         raise ValueError(f"LateFusionExtractor: vector has {values} values, expected 4 per drone")
     n_drones = values // VECTOR_PER_DRONE
-    allowed = (CHANNELS_PER_DRONE, CHANNELS_PER_DRONE + CONTEXT_CHANNELS)
+    allowed = (CHANNELS_PER_DRONE,
+               CHANNELS_PER_DRONE + CONTEXT_LOCAL_CHANNELS + CONTEXT_CHANNELS)
     if channels not in tuple(n_drones * c for c in allowed):
         raise ValueError(f"LateFusionExtractor: image has {channels} channels for {n_drones} "
-                         "drones, expected 4 per drone (6 with context channels)")
+                         "drones, expected 4 per drone (7 with context channels)")
     return image, vector
 
 

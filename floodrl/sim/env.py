@@ -30,10 +30,10 @@ Observation ``Dict``:
   ``P − 1`` to its right). Sampling is nearest-neighbour: each crop pixel takes the grid cell that
   contains its centre. Outside the map the coverage channel is 255 (virtual confinement, paper
   2.4/3.3) and the other channels 0. With ``observation.context_window_m`` (not in the paper)
-  each drone has ``C = 6`` channels instead of 4, channel ``C·d + c``: ``c = 4`` the damage
-  prior of the tile's static layers (``Tile.prior``, box-averaged over one context pixel and
-  stored as ``255·sqrt(p)``) and ``c = 5`` coverage, both over the wide ``context_window_m``
-  window, in the same heading-up frame.
+  each drone has ``C = 7`` channels instead of 4, channel ``C·d + c``: ``c = 4`` the damage
+  prior of the tile's static layers (``Tile.prior``, box-averaged over one crop pixel and
+  stored as ``255·sqrt(p)``) over the layer window, ``c = 5`` the same prior and ``c = 6``
+  coverage, both over the wide ``context_window_m`` window, all in the same heading-up frame.
 * ``vector``: float32 ``(4N,)``, per drone ``(x / map_w, y / map_h, sin θ, cos θ)``; positions are
   clipped to [0, 1] (only a terminal observation after a border crash needs it).
 
@@ -75,7 +75,7 @@ GRADE_VALUES = (0, 128, 192, 255)
 CRASH_CAUSES = {kernels.CRASH_NONE: "", kernels.CRASH_BORDER: "border",
                 kernels.CRASH_SEPARATION: "separation"}
 CHANNELS = ("dem", "infra", "flood_damage", "coverage")
-CONTEXT_CHANNELS = ("context_prior", "context_coverage")
+CONTEXT_CHANNELS = ("prior", "context_prior", "context_coverage")
 # Defaults of the paper (the dataclasses are frozen, so sharing one instance is safe).
 DEFAULT_FLEET, DEFAULT_SENSOR, DEFAULT_OBSERVATION = Fleet(), Sensor(), Observation()
 DEFAULT_REWARD, DEFAULT_SPAWN = Reward(), Spawn()
@@ -97,13 +97,13 @@ def layer_window_m(sensor: Sensor, observation: Observation) -> float:
 
 
 def context_layer(prior: NDArray[np.floating], step_m: float, res: float) -> NDArray[np.uint8]:
-    """The uint8 context plane of one tile: ``255·sqrt(p̄)``, ``p̄`` the prior averaged over a
-    box of one context pixel (``step_m`` metres), so nearest-neighbour sampling at that step
+    """A uint8 prior plane of one tile: ``255·sqrt(p̄)``, ``p̄`` the prior averaged over a
+    box of one crop pixel (``step_m`` metres), so nearest-neighbour sampling at that step
     does not alias away small buildings.
 
     Args:
         prior: ``(H, W)`` probabilities in [0, 1].
-        step_m: Metres per context crop pixel.
+        step_m: Metres per crop pixel.
         res: Metres per grid cell.
     """
     from scipy import ndimage
@@ -222,14 +222,15 @@ class FleetSimulator:
             self.n_flood[t] = int((tile.flood > 0).sum())
         self.context = kernels.NO_CONTEXT
         if self.context_step_m > 0.0:
-            self.context = np.empty((n_t, h, w), np.uint8)
+            self.context = np.empty((n_t, 2, h, w), np.uint8)
             for t, tile in enumerate(self.tiles):
                 if tile.prior is None or tile.prior.shape != (h, w):
                     raise ValueError(
                         f"tile {tile.tile_id}: observation.context_window_m needs the tile's "
                         f"damage prior (Tile.prior, {h}×{w}); attach one with "
                         "floodrl.experiment.context.attach_prior")
-                self.context[t] = context_layer(tile.prior, self.context_step_m, self.res)
+                self.context[t, 0] = context_layer(tile.prior, self.layer_step_m, self.res)
+                self.context[t, 1] = context_layer(tile.prior, self.context_step_m, self.res)
 
         e = n_envs
         self.poses = np.zeros((e, n, 3), np.float64)

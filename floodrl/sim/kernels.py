@@ -38,7 +38,7 @@ TARGET_DESTROYED = 4
 
 # Values written into the coverage grid and the coverage channel.
 COVERED = 255
-NO_CONTEXT = np.zeros((1, 1, 1), np.uint8)  # the context argument when there is none
+NO_CONTEXT = np.zeros((1, 2, 1, 1), np.uint8)  # the context argument when there is none
 
 
 @njit(cache=True)
@@ -474,9 +474,12 @@ def _render_env(
         frame = _crop_frame(x, y, c, s, cov_step_m, res, map_h, p)
         _crop_plane(grid, frame, out[m, k + 3], COVERED)
         if context_step_m > 0.0:
+            planes = context[env_tile[e]]
+            frame = _crop_frame(x, y, c, s, layer_step_m, res, map_h, p)
+            _crop_plane(planes[0], frame, out[m, k + 4], 0)
             frame = _crop_frame(x, y, c, s, context_step_m, res, map_h, p)
-            _crop_plane(context[env_tile[e]], frame, out[m, k + 4], 0)
-            _crop_plane(grid, frame, out[m, k + 5], COVERED)
+            _crop_plane(planes[1], frame, out[m, k + 5], 0)
+            _crop_plane(grid, frame, out[m, k + 6], COVERED)
 
 
 @njit(cache=True)
@@ -498,9 +501,10 @@ def render_batch(
 
     Per drone ``d`` four channels ``C·d + 0..3``: DEM, infrastructure, flood/damage (from
     ``layers[..., 0..2]``, ``layer_step_m`` metres per pixel) and coverage (from ``cov``,
-    ``cov_step_m`` metres per pixel); with ``context_step_m > 0`` two more, ``C·d + 4`` the context
-    layer (``context``, 0 outside the map) and ``C·d + 5`` coverage again, both at
-    ``context_step_m`` metres per pixel (``C = out.shape[1] / N``, 4 or 6). Each ``P × P`` crop is
+    ``cov_step_m`` metres per pixel); with ``context_step_m > 0`` three more: ``C·d + 4`` the
+    context layer's plane 0 at ``layer_step_m``, ``C·d + 5`` its plane 1 and ``C·d + 6`` coverage
+    again, both at ``context_step_m`` metres per pixel (context 0 outside the map; ``C =
+    out.shape[1] / N``, 4 or 7). Each ``P × P`` crop is
     centred on the drone and rotated so its heading points up: pixel ``(i, j)`` (row ``i`` from the
     top, column ``j`` from the left) samples the world point ``pos + f·h + u·r`` with forward
     offset ``f = (P/2 − i − ½)·step``, rightward offset ``u = (j + ½ − P/2)·step``, heading ``h =
@@ -521,8 +525,9 @@ def render_batch(
             (:func:`footprint_crop_range`).
         res: Cell size of the grids, metres.
         out: ``(M, C·N, P, P)`` uint8, written.
-        context: ``(T, H, W)`` uint8 context layer per tile (any 3-D uint8 array when
-            unused, e.g. :data:`NO_CONTEXT`).
+        context: ``(T, 2, H, W)`` uint8 context planes per tile, the damage prior box-averaged
+            for the layer and the context step (any 4-D uint8 array when unused, e.g.
+            :data:`NO_CONTEXT`).
         context_step_m: Metres per crop pixel of the context channels; 0 = none.
     """
     for m in range(env_idx.shape[0]):

@@ -49,5 +49,5 @@ def test_a_tile_with_prior_gives_the_env_context_channels() -> None:
     (with_prior,) = attach_prior([tile], _InfraPrior())  # type: ignore[arg-type]
     env = FleetCoverageEnv([with_prior], observation=CONTEXT)
     obs, _ = env.reset(seed=0)
-    assert obs["image"].shape == (18, 32, 32)
-    assert obs["image"][4].max() > 0  # buildings show in drone 0's context prior
+    assert obs["image"].shape == (21, 32, 32)
+    assert obs["image"][4].max() > 0 and obs["image"][5].max() > 0  # drone 0's prior channels

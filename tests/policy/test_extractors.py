@@ -176,26 +176,33 @@ def test_a_policy_shield_returns_the_flown_actions_and_their_log_probs() -> None
 
 def test_context_channels_add_a_second_shared_encoder() -> None:
     space = gym.spaces.Dict({
-        "image": gym.spaces.Box(0, 255, (6 * 3, 96, 96), np.uint8),
+        "image": gym.spaces.Box(0, 255, (7 * 3, 96, 96), np.uint8),
         "vector": gym.spaces.Box(-1.0, 1.0, (4 * 3,), np.float32),
     })
     extractor = LateFusionExtractor(space, "fast")
-    assert extractor.channels_per_drone == 6
+    assert extractor.channels_per_drone == 7
+    assert extractor.local_channels == 5
     assert extractor.context_cnn is not None
     assert extractor.per_drone_dim == 128 + 64 + 32
     gen = th.Generator().manual_seed(0)
-    batch = {"image": 255 * th.rand(2, 18, 96, 96, generator=gen),
+    batch = {"image": 255 * th.rand(2, 21, 96, 96, generator=gen),
              "vector": th.rand(2, 12, generator=gen)}
     with th.no_grad():
         per_drone = extractor.encode_drones(batch)
-        # Only the context channels changed: only the context part of the embedding moves.
+        # Only the wide context channels changed: only the context part of the embedding moves.
         other = {"image": batch["image"].clone(), "vector": batch["vector"]}
-        other["image"][:, 4:6] = 0.0
+        other["image"][:, 5:7] = 0.0
         moved = extractor.encode_drones(other)
+        # The local prior goes to the first CNN.
+        local = {"image": batch["image"].clone(), "vector": batch["vector"]}
+        local["image"][:, 4] = 0.0
+        moved_local = extractor.encode_drones(local)
     assert per_drone.shape == (2, 3, 224)
     assert th.equal(per_drone[:, 0, :128], moved[:, 0, :128])
     assert not th.equal(per_drone[:, 0, 128:192], moved[:, 0, 128:192])
     assert th.equal(per_drone[:, 1], moved[:, 1])
+    assert not th.equal(per_drone[:, 0, :128], moved_local[:, 0, :128])
+    assert th.equal(per_drone[:, 0, 128:192], moved_local[:, 0, 128:192])
     # The paper's network without context channels keeps its 576 per drone.
     assert LateFusionExtractor(_space(), "paper").per_drone_dim == 576
 

@@ -371,8 +371,8 @@ def test_bad_input_errors(empty: Tile) -> None:
     assert issubclass(ConfigError, ValueError)
 
 
-def test_context_channels_show_the_prior_over_the_wide_window() -> None:
-    # A prior of 1 in the west half: heading north from the centre, the context prior is
+def test_context_channels_show_the_prior_over_both_windows() -> None:
+    # A prior of 1 in the west half: heading north from the centre, both prior channels are
     # 255 on the left of the crop and 0 on the right; 0 (and coverage 255) off the map.
     tile = make_tile("empty", seed=0)
     prior = np.zeros(tile.shape, np.float32)
@@ -382,14 +382,17 @@ def test_context_channels_show_the_prior_over_the_wide_window() -> None:
                            observation=Observation(context_window_m=2400.0))
     obs, _ = env.reset(seed=0, options={"poses": np.array([[500.0, 500.0, math.pi / 2],
                                                              [700.0, 500.0, math.pi / 2]])})
-    assert obs["image"].shape == (12, 96, 96)
-    assert env.observation_space["image"].shape == (12, 96, 96)
-    context = obs["image"][4]  # drone 0: 25 m per pixel, the tile spans rows/cols 28..67
+    assert obs["image"].shape == (14, 96, 96)
+    assert env.observation_space["image"].shape == (14, 96, 96)
+    local = obs["image"][4]  # drone 0, the layer window: 800 m / 96 px, x = 500 + (j - 47.5)·8.3
+    assert local[48, 30] == 255 and local[48, 60] == 0
+    assert local[48, 47] == 255 and local[48, 49] == 0
+    context = obs["image"][5]  # 25 m per pixel, the tile spans rows/cols 28..67
     assert context[48, 30] == 255 and context[48, 60] == 0
-    assert context[5, 5] == 0 and obs["image"][5][5, 5] == 255  # outside the map
-    assert obs["image"][5][48, 48] == 255  # the start footprint is covered
-    # Drone 1's own four channels come after drone 0's six.
-    np.testing.assert_array_equal(obs["image"][6:10].shape, (4, 96, 96))
+    assert context[5, 5] == 0 and obs["image"][6][5, 5] == 255  # outside the map
+    assert obs["image"][6][48, 48] == 255  # the start footprint is covered
+    # Drone 1's own four channels come after drone 0's seven.
+    np.testing.assert_array_equal(obs["image"][7:11].shape, (4, 96, 96))
 
 
 def test_context_channels_need_a_prior() -> None:
