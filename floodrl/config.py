@@ -9,6 +9,7 @@ need, never the whole file. Unknown keys, wrong types and out-of-range values ra
 from __future__ import annotations
 
 import dataclasses
+import re
 import types
 import typing
 from dataclasses import dataclass, field
@@ -385,6 +386,9 @@ class Params:
 T = TypeVar("T")
 
 
+_YAML11_FLOAT = re.compile(r"[-+]?(\d+(\.\d*)?|\.\d+)[eE][-+]?\d+")
+
+
 def _convert(value: Any, annotation: Any, name: str) -> Any:
     """Convert a YAML value to ``annotation``, raising ConfigError naming ``name``."""
     origin = typing.get_origin(annotation)
@@ -413,6 +417,9 @@ def _convert(value: Any, annotation: Any, name: str) -> Any:
             raise ConfigError(f"params: {name}: expected true/false, got {value!r}")
         return value
     if annotation is float:
+        if isinstance(value, str) and _YAML11_FLOAT.fullmatch(value.strip()):
+            # PyYAML reads YAML 1.1, where 5e-5 (no dot) is a string; YAML 1.2 (DVC) a number.
+            return float(value)
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"params: {name}: expected a number, got {value!r}")
         return float(value)
@@ -598,6 +605,9 @@ class Train:
             ``dagger_episodes`` episodes, labels every decision with the teacher's action,
             adds them to the demonstrations and clones again (0 = plain cloning).
         dagger_episodes: Episodes flown by the clone per DAgger round.
+        critic_warmup_steps: PPO decisions during which only the value head learns (the
+            policy and the shared feature extractor frozen), so that the first updates of a
+            cloned policy do not follow the advantages of an untrained critic.
         torch_threads: Threads torch may use; 0 = one per CPU core.
         device: ``auto`` (CUDA when present), ``cpu`` or ``cuda``.
         eval_every_steps: Validation every this many decisions; the best model is kept.
@@ -625,6 +635,7 @@ class Train:
     imitation_lr: float = 1e-3
     dagger_rounds: int = 0
     dagger_episodes: int = 120
+    critic_warmup_steps: int = 0
     torch_threads: int = 0
     device: str = "auto"
     eval_every_steps: int = 20_000
@@ -647,6 +658,7 @@ class Train:
         _require(self.imitation_lr > 0, "train.imitation_lr", "must be > 0")
         _require(self.dagger_rounds >= 0, "train.dagger_rounds", "must be >= 0")
         _require(self.dagger_episodes >= 1, "train.dagger_episodes", "must be >= 1")
+        _require(self.critic_warmup_steps >= 0, "train.critic_warmup_steps", "must be >= 0")
         _require(self.augment in ("none", "dihedral"), "train.augment",
                  f"unknown augmentation {self.augment!r}; expected none or dihedral")
         _require(self.torch_threads >= 0, "train.torch_threads", "must be >= 0")

@@ -206,13 +206,25 @@ class _TrainingCallback(BaseCallback):
         self.total = total
         self.on_validation = on_validation
         self.bar: tqdm | None = None
+        self.critic_only = False
         self.t0 = time.monotonic()
         self.steps0 = 0
         baseline = state.get("baseline") or {}
         self.min_coverage = (baseline["coverage"] - params.train.max_coverage_deficit
                              if baseline.get("coverage") is not None else -math.inf)
 
+    def _set_critic_only(self, critic_only: bool) -> None:
+        """Freeze (or thaw) every policy parameter but the value head's."""
+        value_net = self.model.policy.value_net
+        assert isinstance(value_net, th.nn.Module)
+        value_head = {id(p) for p in value_net.parameters()}
+        for param in self.model.policy.parameters():
+            if id(param) not in value_head:
+                param.requires_grad_(not critic_only)
+        self.critic_only = critic_only
+
     def _on_training_start(self) -> None:
+        self._set_critic_only(self.num_timesteps < self.params.train.critic_warmup_steps)
         self.bar = tqdm(total=self.total, initial=self.num_timesteps, unit="step",
                         desc="train", file=sys.stderr, dynamic_ncols=True, mininterval=2.0,
                         disable=not self.params.train.progress_bar)
@@ -226,6 +238,8 @@ class _TrainingCallback(BaseCallback):
                 self.on_validation(row)
 
     def _on_step(self) -> bool:
+        if self.critic_only and self.num_timesteps >= self.params.train.critic_warmup_steps:
+            self._set_critic_only(False)
         infos = self.locals.get("infos", [])
         dones = self.locals.get("dones", [])
         for done, info in zip(dones, infos, strict=False):
@@ -290,6 +304,7 @@ class _TrainingCallback(BaseCallback):
         write_json_atomic(self.dir / STATE_FILE, self.state)
 
     def _on_training_end(self) -> None:
+        self._set_critic_only(False)
         if self.bar is not None:
             self.bar.close()
 

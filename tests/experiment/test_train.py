@@ -12,6 +12,7 @@ from floodrl.config import ConfigError, Params, Ppo, Reward, Train, apply_profil
 from floodrl.experiment.evaluate import load_agent
 from floodrl.experiment.tracking import stage_run
 from floodrl.experiment.train import (
+    MODEL_FILE,
     STATE_FILE,
     LinearSchedule,
     fingerprint,
@@ -129,6 +130,23 @@ def test_training_behind_the_policy_shield(tmp_path: Path, tiles: tuple[list, li
     assert load_agent(tmp_path / "agent.zip").policy.action_shield is None  # not saved
 
 
+@pytest.mark.slow
+def test_critic_warmup_trains_only_the_value_head(tmp_path: Path,
+                                                  tiles: tuple[list, list]) -> None:  # type: ignore[type-arg]
+    import torch as th
+
+    models = []
+    for steps in (128, 256):
+        params = tiny_params(total_timesteps=steps, critic_warmup_steps=10_000)
+        train_agent(*tiles, params, tmp_path / f"agent{steps}.zip", tmp_path / f"ckpt{steps}")
+        models.append(load_agent(tmp_path / f"ckpt{steps}" / MODEL_FILE).policy.state_dict())
+    short, long = models
+    # Same seed, same start: 128 more decisions moved the critic and nothing else.
+    assert not th.equal(short["value_net.weight"], long["value_net.weight"])
+    frozen = [k for k in short if not k.startswith("value_net.")]
+    assert frozen and all(th.equal(short[k], long[k]) for k in frozen)
+
+
 def test_is_better_prefers_safe_then_discovering() -> None:
     safe = {"crash_rate": 0.0, "discovery": 0.5, "coverage": 0.6}
     risky = {"crash_rate": 0.5, "discovery": 0.9, "coverage": 0.7}
@@ -164,6 +182,12 @@ def test_params_out_of_range_are_refused() -> None:
         from_dict(Train, {"shield": "sometimes"}, "train")
     with pytest.raises(ConfigError, match="train.damaged_tile_repeat"):
         from_dict(Train, {"damaged_tile_repeat": 0}, "train")
+    with pytest.raises(ConfigError, match="train.critic_warmup_steps"):
+        from_dict(Train, {"critic_warmup_steps": -1}, "train")
+    with pytest.raises(ConfigError, match="ppo.learning_rate: expected a number"):
+        from_dict(Ppo, {"learning_rate": "fast"}, "ppo")
+    # YAML 1.1 (PyYAML) reads 5e-5 as a string; it still means the number.
+    assert from_dict(Ppo, {"learning_rate": "5e-5"}, "ppo").learning_rate == 5e-5
 
 
 def test_profiles_apply_on_top_of_the_sections() -> None:
