@@ -238,8 +238,18 @@ class PriorMaps:
         return sim.tiles[int(sim.env_tile[0])]
 
     def __call__(self, env_index: int) -> NDArray[np.float32]:
-        """``(H, W)`` prior of env ``env_index``'s tile (static layers only)."""
-        static = static_layers(self.tile_of(env_index))
+        """``(H, W)`` prior of env ``env_index``'s tile (static layers only).
+
+        A tile that carries its prior (``Tile.prior``, attached from this same model by
+        :func:`floodrl.experiment.context.attach_prior`, and turned with the tile by
+        :mod:`floodrl.experiment.augment`, which the model's distance and density features
+        commute with) is used as it is: predicting every dihedral variant again cost the
+        imitation stage minutes.
+        """
+        tile = self.tile_of(env_index)
+        if tile.prior is not None:
+            return np.asarray(tile.prior, np.float32)
+        static = static_layers(tile)
         if static.tile_id not in self._cache:
             self._cache[static.tile_id] = self.model.predict_map(static)
         return self._cache[static.tile_id]

@@ -96,3 +96,17 @@ def test_prior_hook_reads_static_layers_only() -> None:
         baseline_methods(artifacts, PARAMS, methods=["fixed_pattern"])
     with pytest.raises(ValueError, match="no training tiles"):
         fit_baselines([], [], PARAMS)
+
+
+def test_prior_maps_use_a_prior_the_tile_carries() -> None:
+    class _Unused:
+        def predict_map(self, static: object) -> None:
+            raise AssertionError("the carried prior should have been used")
+
+    tile = make_tile("village", 300, 1)
+    prior = np.linspace(0.0, 1.0, tile.shape[0] * tile.shape[1], dtype=np.float32)
+    tile = dataclasses.replace(tile, prior=prior.reshape(tile.shape))
+    env = FleetCoverageEnv([tile])
+    env.reset(seed=0)
+    maps = PriorMaps(_Unused(), [env])  # type: ignore[arg-type]
+    np.testing.assert_array_equal(maps(0), tile.prior)
