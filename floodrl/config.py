@@ -605,6 +605,8 @@ class Train:
             ``dagger_episodes`` episodes, labels every decision with the teacher's action,
             adds them to the demonstrations and clones again (0 = plain cloning).
         dagger_episodes: Episodes flown by the clone per DAgger round.
+        dagger_epochs: Passes over all demonstrations after each DAgger round (the fit goes on
+            from the clone's weights); None = ``imitation_epochs``.
         critic_warmup_steps: PPO decisions during which only the value head learns (the
             policy and the shared feature extractor frozen), so that the first updates of a
             cloned policy do not follow the advantages of an untrained critic.
@@ -635,6 +637,7 @@ class Train:
     imitation_lr: float = 1e-3
     dagger_rounds: int = 0
     dagger_episodes: int = 120
+    dagger_epochs: int | None = None
     critic_warmup_steps: int = 0
     torch_threads: int = 0
     device: str = "auto"
@@ -658,6 +661,8 @@ class Train:
         _require(self.imitation_lr > 0, "train.imitation_lr", "must be > 0")
         _require(self.dagger_rounds >= 0, "train.dagger_rounds", "must be >= 0")
         _require(self.dagger_episodes >= 1, "train.dagger_episodes", "must be >= 1")
+        _require(self.dagger_epochs is None or self.dagger_epochs >= 1, "train.dagger_epochs",
+                 "must be >= 1 (or null for train.imitation_epochs)")
         _require(self.critic_warmup_steps >= 0, "train.critic_warmup_steps", "must be >= 0")
         _require(self.augment in ("none", "dihedral"), "train.augment",
                  f"unknown augmentation {self.augment!r}; expected none or dihedral")

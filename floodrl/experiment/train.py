@@ -503,13 +503,14 @@ def _imitate(model: PPO, train_tiles: Sequence[Tile], params: Params,
 
     history = clone_behaviour(model.policy, demos, cfg.imitation_epochs,
                               params.ppo.batch_size, cfg.imitation_lr, cfg.seed, show)
+    dagger_epochs = cfg.imitation_epochs if cfg.dagger_epochs is None else cfg.dagger_epochs
     for round_ in range(cfg.dagger_rounds):
-        epochs_done += cfg.imitation_epochs
+        epochs_done += cfg.imitation_epochs if round_ == 0 else dagger_epochs
         flown = collect_demonstrations(tiles, teacher, cfg.dagger_episodes, params,
                                        cfg.seed + 1 + round_, pilot=model,
                                        resample=resample, progress=cfg.progress_bar)
         demos = demos + flown
-        history += clone_behaviour(model.policy, demos, cfg.imitation_epochs,
+        history += clone_behaviour(model.policy, demos, dagger_epochs,
                                    params.ppo.batch_size, cfg.imitation_lr, cfg.seed + 1 + round_,
                                    show)
     report = {"teacher": cfg.imitation, "decisions": len(demos), "episodes": demos.episodes,

@@ -95,6 +95,20 @@ def test_training_starts_from_the_cloned_teacher(tmp_path: Path) -> None:
     assert len(report["history"]) == 2
 
 
+@pytest.mark.slow
+def test_dagger_rounds_fit_their_own_epochs(tmp_path: Path) -> None:
+    params = _params(imitation="greedy", imitation_episodes=4, imitation_epochs=2,
+                     dagger_rounds=2, dagger_episodes=4, dagger_epochs=1)
+    tiles = [make_tile("village", TILE_PX, 1), make_tile("empty", TILE_PX, 2)]
+    train_agent(tiles, tiles, params, tmp_path / "agent.zip", tmp_path / "ckpt",
+                teacher=lambda bank: _Turner())
+    import json
+
+    report = json.loads((tmp_path / "ckpt" / "state.json").read_text())["imitation"]
+    assert len(report["history"]) == 2 + 1 + 1
+    assert report["episodes"] == 4 + 4 + 4 and report["dagger_rounds"] == 2
+
+
 def test_dagger_labels_the_states_the_pilot_flies() -> None:
     # The pilot flies everything straight, the teacher labels drone 0 "left": the recorded
     # actions are the teacher's, the states the pilot's (drone 0 never turns).
