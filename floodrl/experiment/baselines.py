@@ -43,8 +43,9 @@ import pandas as pd
 from numpy.typing import NDArray
 
 from floodrl.config import Params
+from floodrl.experiment.context import fit_prior
 from floodrl.experiment.evaluate import EpisodeTable, MethodFactory, Predictor, run_episodes
-from floodrl.experiment.prior_model import PriorModel, fit_prior_model, static_layers
+from floodrl.experiment.prior_model import PriorModel, static_layers
 from floodrl.experiment.replay import add_adaptation
 from floodrl.planners.fixed_pattern import (
     FixedPatternPlan,
@@ -177,16 +178,9 @@ def fit_baselines(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params
     methods = list(cfg.methods if methods is None else methods)
     report: dict[str, Any] = {"methods": methods}
     artifacts = BaselineArtifacts(report=report)
-    if (PRIOR_LAWNMOWER in methods or GREEDY in methods) and prior is not None:
-        report["prior"] = dict(prior.report)
-        artifacts.prior = prior
-    elif PRIOR_LAWNMOWER in methods or GREEDY in methods:
-        started = time.perf_counter()
-        prior = fit_prior_model(train_tiles, cfg.prior, params.reward.target_min_grade,
-                                cfg.seed, val_tiles)
-        report["prior"] = {**prior.report, "fit_s": round(time.perf_counter() - started, 2)}
-        artifacts.prior = prior
-        log.info("prior model: validation ROC-AUC %s", prior.report.get("val", {}).get("roc_auc"))
+    if PRIOR_LAWNMOWER in methods or GREEDY in methods:
+        artifacts.prior = fit_prior(params, train_tiles, val_tiles) if prior is None else prior
+        report["prior"] = dict(artifacts.prior.report)
     if FIXED_PATTERN in methods:
         if params.spawn.test != "gaussian_formation":
             raise ValueError(f"baselines.fixed_pattern: needs spawn.test=gaussian_formation, "

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -109,12 +110,12 @@ def collect_demonstrations(tiles: Sequence[Tile], teacher: Teacher, n_episodes: 
         raise ValueError("imitation: needs at least one tile and one episode")
     started = time.perf_counter()
     n_envs = max(1, min(n_envs, n_episodes))
-    index = {tile.tile_id: i for i, tile in reversed(list(enumerate(tiles)))}
-    order = sorted(index.values())
-    distinct = [tiles[i] for i in order]
-    slot = {tiles[i].tile_id: k for k, i in enumerate(order)}
-    weights = np.bincount([slot[t.tile_id] for t in tiles], minlength=len(distinct))
-    weights = weights / weights.sum()
+    first: dict[str, Tile] = {}
+    for tile in tiles:
+        first.setdefault(tile.tile_id, tile)
+    distinct = list(first.values())
+    counts = Counter(tile.tile_id for tile in tiles)
+    weights = np.array([counts[tile_id] for tile_id in first], np.float64) / len(tiles)
     bank = [FleetCoverageEnv(distinct, fleet=params.fleet, sensor=params.sensor,
                              observation=params.observation, reward=params.reward,
                              spawn=params.spawn, spawn_mode=params.spawn.train)

@@ -38,6 +38,7 @@ from tqdm import tqdm
 
 from floodrl.config import Params
 from floodrl.experiment.augment import augment
+from floodrl.experiment.context import uses_context
 from floodrl.experiment.evaluate import Predictor, run_episodes
 from floodrl.experiment.stats import mean_ci
 from floodrl.experiment.tracking import MlflowWriter, log_metrics, write_json_atomic
@@ -120,7 +121,7 @@ def training_config(params: Params) -> dict[str, Any]:
     ``baselines`` section too when the run clones a planner or sees the prior's context
     channels."""
     names = ["fleet", "sensor", "observation", "reward", "spawn", "policy", "ppo", "train"]
-    if params.train.imitation != "none" or params.observation.context_window_m is not None:
+    if params.train.imitation != "none" or uses_context(params.observation):
         names.append("baselines")
     return {name: asdict(getattr(params, name)) for name in names} | {"profile": params.profile}
 
@@ -493,19 +494,19 @@ def _imitate(model: PPO, train_tiles: Sequence[Tile], params: Params,
     resample = extractor.resample if isinstance(extractor, LateFusionExtractor) else None
     demos = collect_demonstrations(tiles, teacher, cfg.imitation_episodes, params, cfg.seed,
                                    resample=resample, progress=cfg.progress_bar)
-    epochs_done = 0
+    history: list[dict[str, float]] = []
 
     def show(epoch: int, loss: float, accuracy: float) -> None:
+        epochs_done = len(history)  # of the fits before this one
         log_metrics({"imitation/loss": loss, "imitation/accuracy": accuracy},
                     step=epochs_done + epoch)
         print(f"imitation: epoch {epochs_done + epoch} loss {loss:.3f} accuracy {accuracy:.3f}",
               file=sys.stderr, flush=True)
 
-    history = clone_behaviour(model.policy, demos, cfg.imitation_epochs,
-                              params.ppo.batch_size, cfg.imitation_lr, cfg.seed, show)
+    history += clone_behaviour(model.policy, demos, cfg.imitation_epochs,
+                               params.ppo.batch_size, cfg.imitation_lr, cfg.seed, show)
     dagger_epochs = cfg.imitation_epochs if cfg.dagger_epochs is None else cfg.dagger_epochs
     for round_ in range(cfg.dagger_rounds):
-        epochs_done += cfg.imitation_epochs if round_ == 0 else dagger_epochs
         flown = collect_demonstrations(tiles, teacher, cfg.dagger_episodes, params,
                                        cfg.seed + 1 + round_, pilot=model,
                                        resample=resample, progress=cfg.progress_bar)
@@ -531,17 +532,15 @@ def imitation_teacher(params: Params, train_tiles: Sequence[Tile], val_tiles: Se
     """
     if params.train.imitation == "none":
         return None
+    fitted: list[PriorModel] = [] if prior is None else [prior]
 
     def factory(bank: Sequence[Any]) -> Any:
-        from floodrl.experiment.baselines import (
-            GREEDY,
-            BaselineArtifacts,
-            baseline_methods,
-            fit_baselines,
-        )
+        from floodrl.experiment.baselines import GREEDY, BaselineArtifacts, baseline_methods
+        from floodrl.experiment.context import fit_prior
 
-        artifacts = (fit_baselines(train_tiles, val_tiles, params, methods=[GREEDY])
-                     if prior is None else BaselineArtifacts(prior=prior))
+        if not fitted:  # once, at the first call: DAgger calls the factory every round
+            fitted.append(fit_prior(params, train_tiles, val_tiles))
+        artifacts = BaselineArtifacts(prior=fitted[0])
         return baseline_methods(artifacts, params, [GREEDY])[GREEDY](bank)
 
     return factory

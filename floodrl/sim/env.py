@@ -75,7 +75,6 @@ GRADE_VALUES = (0, 128, 192, 255)
 CRASH_CAUSES = {kernels.CRASH_NONE: "", kernels.CRASH_BORDER: "border",
                 kernels.CRASH_SEPARATION: "separation"}
 CHANNELS = ("dem", "infra", "flood_damage", "coverage")
-CONTEXT_CHANNELS = ("prior", "context_prior", "context_coverage")
 # Defaults of the paper (the dataclasses are frozen, so sharing one instance is safe).
 DEFAULT_FLEET, DEFAULT_SENSOR, DEFAULT_OBSERVATION = Fleet(), Sensor(), Observation()
 DEFAULT_REWARD, DEFAULT_SPAWN = Reward(), Spawn()
