@@ -10,9 +10,10 @@ their work at every step:
 4. :class:`ClockCallback` measures the run's wall-clock time and its decisions per second.
 5. :class:`ValidationCallback` validates every ``train.eval_every_steps`` decisions; its child
    :class:`KeepBestCallback` keeps the best validation and its model.
-6. :class:`CheckpointCallback` writes a resumable checkpoint after every validation and every
-   ``train.checkpoint_every_steps`` decisions.
-7. :class:`AfterValidationCallback` hands each validation row to the caller.
+6. :class:`CheckpointCallback` writes a resumable checkpoint at the first rollout boundary after
+   every validation and every ``train.checkpoint_every_steps`` decisions.
+7. :class:`AfterValidationCallback` hands each validation row to the caller, once a checkpoint
+   holds it.
 
 The callbacks share one checkpoint state (:data:`CheckpointState`), the JSON document
 ``state.json`` of the checkpoint folder, which :func:`load_state` reads back.
@@ -31,28 +32,31 @@ from typing import Any
 
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback, EventCallback
-from stable_baselines3.common.vec_env import VecNormalize
 from tqdm import tqdm
 
 from floodrl.config import Params
+from floodrl.experiment import resume
 from floodrl.experiment.tracking import log_metrics
 from floodrl.experiment.validation import is_better, validate
 from floodrl.io import write_atomic, write_json_atomic
 from floodrl.tile import Tile
 
-# The checkpoint folder: model with optimiser state, reward normaliser, state, best model.
+# The checkpoint folder: model with optimiser state, the rest of the run state
+# (floodrl.experiment.resume: generators, environments, reward normaliser), state, best model.
 STATE_FILE = "state.json"
 MODEL_FILE = "model.zip"
 BEST_FILE = "best_model.zip"
-NORM_FILE = "vecnormalize.pkl"
+RESUME_FILE = resume.RESUME_FILE
 # The last rollout observations (16 × 110 KB, twice with VecNormalize) would triple a model
-# file; a resumed run resets its environments anyway.
+# file (and are pickled there): they go to resume.npz, compressed, instead.
 _UNSAVED = ["_last_obs", "_last_original_obs", "_last_episode_starts"]
 _EPISODE_METRICS = ("coverage", "discovery", "flood_discovery", "survival_steps")
 
 # The checkpoint's state.json: fingerprint, num_timesteps, history (validation rows), best (the
 # kept row), next_eval and next_checkpoint (decisions), baseline (the Lawnmower's validation
-# row), wall_s_before and wall_s (seconds), and imitation (the cloning report) when cloned.
+# row), wall_s_before and wall_s (seconds), imitation (the cloning report) when cloned, resume
+# (the JSON part of floodrl.experiment.resume's run state) and files (SHA-256 of model.zip and
+# resume.npz: state.json, written last, commits the checkpoint).
 CheckpointState = dict[str, Any]
 
 
@@ -65,14 +69,16 @@ def new_state(fingerprint: str, eval_every_steps: int,
 
 
 def load_state(checkpoint_dir: Path, fingerprint: str) -> CheckpointState | None:
-    """The checkpoint state if it belongs to this ``fingerprint``, else None (folder cleared)."""
+    """The checkpoint state if it belongs to this ``fingerprint`` and its files are whole, else
+    None (folder cleared: a fresh run, which is deterministic, ends as the resumed one would)."""
     state_path = checkpoint_dir / STATE_FILE
-    if state_path.is_file() and (checkpoint_dir / MODEL_FILE).is_file():
+    if state_path.is_file():
         try:
             state = json.loads(state_path.read_text())
         except (OSError, json.JSONDecodeError):
             state = None
-        if isinstance(state, dict) and state.get("fingerprint") == fingerprint:
+        if (isinstance(state, dict) and state.get("fingerprint") == fingerprint
+                and "resume" in state and resume.files_intact(checkpoint_dir, state.get("files"))):
             return state
     if checkpoint_dir.exists():
         shutil.rmtree(checkpoint_dir)
@@ -320,15 +326,19 @@ class KeepBestCallback(BaseCallback):
 
 
 class CheckpointCallback(BaseCallback):
-    """Writes a resumable checkpoint after every validation and every ``every`` decisions.
+    """Writes a resumable checkpoint after every validation and every ``every`` decisions, at
+    the next rollout boundary.
 
-    A validation is always followed by a checkpoint, so the kept best model and the state that
-    describes it never disagree after a kill. Each file is written to a temporary name, then
-    renamed.
+    Checkpoints are taken only between rollouts (at a rollout's start, once ``train()`` has
+    consumed the last buffer, or at the training's start), so ``every`` is rounded up to a
+    multiple of ``n_steps × n_envs``, and a run resumed from any checkpoint ends with the same
+    model, byte for byte, as one never stopped (:mod:`floodrl.experiment.resume`). A validation
+    is followed by a checkpoint at the next boundary; a kill in between replays the validation
+    (deterministically) on resume. Each file is written to a temporary name, then renamed;
+    ``state.json`` last, with the digests of the others, so a torn checkpoint is not resumed.
 
     Args:
-        checkpoint_dir: The checkpoint folder (``model.zip``, ``vecnormalize.pkl``,
-            ``state.json``).
+        checkpoint_dir: The checkpoint folder (``model.zip``, ``resume.npz``, ``state.json``).
         state: The shared checkpoint state (``next_checkpoint``; all of it is written).
         every: ``train.checkpoint_every_steps`` (decisions).
         clock: The run's clock (the state's ``wall_s``).
@@ -343,34 +353,43 @@ class CheckpointCallback(BaseCallback):
         self.every = every
         self.clock = clock
         self.validation = validation
+        self.saved_rows = len(validation.history)
 
     def _on_training_start(self) -> None:
-        if self.validation.validated:
-            self.save()
+        self._on_rollout_start()
 
-    def _on_step(self) -> bool:
-        if self.validation.validated or self.num_timesteps >= self.state["next_checkpoint"]:
+    def _on_rollout_start(self) -> None:
+        if (len(self.validation.history) > self.saved_rows
+                or self.num_timesteps >= self.state["next_checkpoint"]):
             while self.state["next_checkpoint"] <= self.num_timesteps:
                 self.state["next_checkpoint"] += self.every
             self.save()
+
+    def _on_step(self) -> bool:
         return True
 
     def save(self) -> None:
-        """Model (with optimiser state), reward normaliser and state, each atomically."""
+        """Model (with optimiser state), run state and ``state.json``, each atomically (call
+        between rollouts only)."""
         write_atomic(self.dir / MODEL_FILE, lambda tmp: self.model.save(tmp, exclude=_UNSAVED))
-        env = self.model.get_env()
-        if isinstance(env, VecNormalize):
-            write_atomic(self.dir / NORM_FILE, lambda tmp: env.save(str(tmp)))
+        self.state["resume"] = resume.save(self.dir, self.model)
+        self.state["files"] = resume.digests(self.dir, (MODEL_FILE, RESUME_FILE))
         self.state["num_timesteps"] = int(self.num_timesteps)
         self.state["wall_s"] = self.clock.wall_s()
         write_json_atomic(self.dir / STATE_FILE, self.state)
+        self.saved_rows = len(self.validation.history)
 
 
 class AfterValidationCallback(BaseCallback):
-    """Calls ``on_validation`` with each row of ``validation``, once its checkpoint is written.
+    """Calls ``on_validation`` with each row of ``validation``, once a checkpoint holds it.
+
+    Chained after the :class:`CheckpointCallback`, it hands the rows over at the rollout
+    boundary where that one saves; :meth:`flush` hands over the rest (after the final
+    checkpoint of a run).
 
     Args:
-        validation: The validations watched.
+        validation: The validations watched (the rows already in its history were handed
+            over by the run that checkpointed them).
         on_validation: Called with every validation row.
     """
 
@@ -379,14 +398,20 @@ class AfterValidationCallback(BaseCallback):
         super().__init__()
         self.validation = validation
         self.on_validation = on_validation
+        self.handed = len(validation.history)
 
-    def _notify(self) -> None:
-        if self.validation.validated and self.validation.last_row is not None:
-            self.on_validation(self.validation.last_row)
+    def flush(self) -> None:
+        """Hand over every row not handed over yet."""
+        history = self.validation.history
+        while self.handed < len(history):
+            self.handed += 1
+            self.on_validation(history[self.handed - 1])
 
     def _on_training_start(self) -> None:
-        self._notify()
+        self.flush()
+
+    def _on_rollout_start(self) -> None:
+        self.flush()
 
     def _on_step(self) -> bool:
-        self._notify()
         return True

@@ -7,10 +7,12 @@ spawn (``spawn.test``) and ``train.eval_seeds`` seeds per tile; the best validat
 discovery among those with a crash rate of at most ``train.max_crash_rate``) is kept as the
 trained agent. The test tiles are never seen.
 
-Checkpoints (model with optimiser state, reward-normaliser statistics, validation history and
-best model) are written every ``train.checkpoint_every_steps`` decisions under a checkpoint
-folder. A later call with the *same* configuration and tiles resumes from there; any other
-configuration starts afresh (the folder carries a fingerprint of both).
+Checkpoints (model with optimiser state, the run state of :mod:`floodrl.experiment.resume`:
+generators, environments mid-episode, reward normaliser; validation history and best model) are
+written every ``train.checkpoint_every_steps`` decisions, rounded up to a rollout boundary, under
+a checkpoint folder. A later call with the *same* configuration and tiles resumes from there and
+ends, on CPU, with the same model byte for byte as a run never stopped; any other configuration
+starts afresh (the folder carries a fingerprint of both).
 
 The work during training (critic warm-up, episode metrics, progress, validation, best-model
 keeping, checkpoints) is done by the callbacks of :mod:`floodrl.experiment.callbacks`, which
@@ -41,12 +43,11 @@ from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
 from floodrl import paths
 from floodrl.config import Params, apply_profile, as_dict, replace
-from floodrl.experiment import stage_inputs
+from floodrl.experiment import resume, stage_inputs
 from floodrl.experiment.augment import augment
 from floodrl.experiment.callbacks import (
     BEST_FILE,
     MODEL_FILE,
-    NORM_FILE,
     AfterValidationCallback,
     CheckpointCallback,
     ClockCallback,
@@ -241,14 +242,12 @@ def train_agent(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params: 
     set_torch_threads(cfg.torch_threads)
     fp = fingerprint(params, train_tiles, val_tiles)
     state = load_state(checkpoint_dir, fp)
+    resuming = state is not None
     checkpoint_dir.mkdir(parents=True, exist_ok=True)
 
     venv: VecEnv = make_training_env(train_tiles, params, cfg.seed)
-    if params.ppo.normalize_reward:
-        if state is not None and (checkpoint_dir / NORM_FILE).is_file():
-            venv = VecNormalize.load(str(checkpoint_dir / NORM_FILE), venv)
-        else:
-            venv = VecNormalize(venv, norm_obs=False, norm_reward=True, gamma=params.ppo.gamma)
+    if params.ppo.normalize_reward:  # its statistics, on resume, from the run state
+        venv = VecNormalize(venv, norm_obs=False, norm_reward=True, gamma=params.ppo.gamma)
     if state is not None:
         model = PPO.load(checkpoint_dir / MODEL_FILE, env=venv, device=device)
         resumed_from = int(model.num_timesteps)
@@ -288,11 +287,15 @@ def train_agent(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params: 
                                     validation)
     chain: list[BaseCallback] = [CriticWarmupCallback(cfg.critic_warmup_steps),
                                  EpisodeMetricsCallback(), progress, clock, validation, checkpoint]
-    if on_validation is not None:
-        chain.append(AfterValidationCallback(validation, on_validation))
+    after = None if on_validation is None else AfterValidationCallback(validation, on_validation)
+    if after is not None:
+        chain.append(after)
     callbacks = CallbackList(chain)
     remaining = cfg.total_timesteps - int(model.num_timesteps)
     t0 = time.monotonic()
+    if resuming:
+        # Last, as PPO.load reseeded every generator: the run continues where it stopped.
+        resume.load(checkpoint_dir, model, state["resume"])
     if remaining > 0:
         model.learn(total_timesteps=remaining, callback=callbacks,
                     reset_num_timesteps=False, log_interval=1, progress_bar=False)
@@ -304,10 +307,10 @@ def train_agent(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params: 
     # A final validation, unless the last one was at this very step.
     history = validation.history
     if not history or history[-1]["step"] < model.num_timesteps:
-        row = validation.validate()
-        if on_validation is not None:
-            on_validation(row)
+        validation.validate()
     checkpoint.save()
+    if after is not None:
+        after.flush()
     venv.close()
 
     best_file = checkpoint_dir / BEST_FILE

@@ -39,6 +39,12 @@ from floodrl.sim.env import (
 )
 from floodrl.tile import Tile
 
+# The simulator's per-copy arrays (leading axis ``n_envs``): the whole state of the episodes in
+# flight. Restored in place, because the Numba kernels hold views of these very arrays.
+_SIM_ARRAYS = ("poses", "cov", "env_tile", "t_phys", "decision", "traj", "sep_stats", "counts",
+               "gains", "crash", "last_crash", "cov_curve", "disc_curve", "flood_curve",
+               "overrides")
+
 
 class BatchedFleetVecEnv(VecEnv):
     """``n_envs`` fleet envs stepped together.
@@ -54,6 +60,9 @@ class BatchedFleetVecEnv(VecEnv):
         ValueError: On the bad inputs :class:`~floodrl.sim.env.FleetCoverageEnv` rejects.
 
     Options (``set_options``) understood at the next ``reset()``: ``tile_index``, ``poses``.
+
+    :meth:`get_state` and :meth:`set_state` save and restore the episodes in flight (a resumed
+    training run continues them exactly).
     """
 
     def __init__(self, tiles: Sequence[Tile], n_envs: int, fleet: Fleet = DEFAULT_FLEET,
@@ -152,6 +161,53 @@ class BatchedFleetVecEnv(VecEnv):
     def get_images(self) -> Sequence[np.ndarray | None]:
         """RGB pictures of every copy."""
         return [self.sim.render_rgb(i) for i in range(self.num_envs)]
+
+    # ---- state ----------------------------------------------------------------------------
+    def get_state(self) -> dict[str, Any]:
+        """The state of every copy: what the future of the bank depends on.
+
+        Returns:
+            Plain values, copies: ``sim/<name>`` numpy arrays (poses ``(E, N, 3)`` in m and rad,
+            coverage ``(E, H, W)``, step counters, current tile indices ``(E,)``, trajectories,
+            running counts and curves), ``returns`` ``(E,)`` float64 (the episodes' returns so
+            far), and ``rngs``, the JSON-able bit-generator state of each copy's generator (the
+            one that draws its tiles and spawns).
+        """
+        state: dict[str, Any] = {f"sim/{name}": getattr(self.sim, name).copy()
+                                 for name in _SIM_ARRAYS}
+        state["returns"] = self._returns.copy()
+        state["rngs"] = [rng.bit_generator.state for rng in self._rngs]
+        return state
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Restore a state of :meth:`get_state` (of a bank with the same tiles and sizes).
+
+        Seeds and options pending from ``seed()`` / ``set_options()`` are dropped: the bank
+        continues the saved episodes, and needs no ``reset()``.
+
+        Raises:
+            ValueError: On a missing entry or one of another shape (one line naming it).
+        """
+        for name in _SIM_ARRAYS:
+            target = getattr(self.sim, name)
+            value = np.asarray(state.get(f"sim/{name}"))
+            if value.shape != target.shape:
+                raise ValueError(f"env state sim/{name}: expected shape {target.shape}, "
+                                 f"got {value.shape}")
+            target[...] = value
+        returns = np.asarray(state.get("returns"))
+        rngs = state.get("rngs")
+        if returns.shape != self._returns.shape:
+            raise ValueError(f"env state returns: expected shape {self._returns.shape}, "
+                             f"got {returns.shape}")
+        if not isinstance(rngs, list) or len(rngs) != self.num_envs:
+            raise ValueError(f"env state rngs: expected {self.num_envs} generator states")
+        self._returns[:] = returns
+        for rng, rng_state in zip(self._rngs, rngs, strict=True):
+            rng.bit_generator.state = rng_state
+        self._reset_seeds()
+        self._reset_options()
+        self._started = True
 
     # ---- extras -------------------------------------------------------------------------------
     def trajectory(self, index: int) -> NDArray[np.float32]:
