@@ -140,6 +140,7 @@ stages:
       - floodrl/experiment/methods.py
       - floodrl/experiment/prior_channels.py
       - floodrl/experiment/prior_model.py
+      - floodrl/experiment/resume.py
       - floodrl/experiment/rollout.py
       - floodrl/experiment/stage_inputs.py
       - floodrl/experiment/stats.py

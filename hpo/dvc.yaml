@@ -30,6 +30,7 @@ stages:
       - floodrl/experiment/prior_channels.py
       - floodrl/experiment/prior_model.py
       - floodrl/experiment/replay.py
+      - floodrl/experiment/resume.py
       - floodrl/experiment/rollout.py
       - floodrl/experiment/stage_inputs.py
       - floodrl/experiment/stats.py

@@ -55,7 +55,8 @@ def capture(model: BaseAlgorithm) -> tuple[dict[str, NDArray[Any]], dict[str, An
     doc: dict[str, Any] = {"num_timesteps": int(model.num_timesteps)}
     version, internal, gauss = random.getstate()
     doc["python_random"] = [version, list(internal), gauss]
-    _, keys, pos, has_gauss, cached = np.random.get_state(legacy=True)
+    # The legacy global generator: SB3 shuffles minibatches with np.random.permutation.
+    _, keys, pos, has_gauss, cached = np.random.get_state(legacy=True)  # noqa: NPY002
     arrays["rng/numpy_keys"] = np.asarray(keys)
     doc["numpy_random"] = {"pos": int(pos), "has_gauss": int(has_gauss),
                            "cached_gaussian": float(cached)}
@@ -118,7 +119,7 @@ def restore(model: BaseAlgorithm, arrays: dict[str, NDArray[Any]], doc: dict[str
     version, internal, gauss = doc["python_random"]
     random.setstate((version, tuple(internal), gauss))
     numpy_random = doc["numpy_random"]
-    np.random.set_state(("MT19937", arrays["rng/numpy_keys"], numpy_random["pos"],
+    np.random.set_state(("MT19937", arrays["rng/numpy_keys"], numpy_random["pos"],  # noqa: NPY002
                          numpy_random["has_gauss"], numpy_random["cached_gaussian"]))
     th.set_rng_state(th.from_numpy(arrays["rng/torch"].copy()))
     if "rng/cuda" in arrays and model.device.type == "cuda":
@@ -129,7 +130,8 @@ def restore(model: BaseAlgorithm, arrays: dict[str, NDArray[Any]], doc: dict[str
 def save(checkpoint_dir: Path, model: BaseAlgorithm) -> dict[str, Any]:
     """Write ``resume.npz`` (atomically) into ``checkpoint_dir``; return the JSON part."""
     arrays, doc = capture(model)
-    write_atomic(checkpoint_dir / RESUME_FILE, lambda tmp: np.savez_compressed(tmp, **arrays))
+    write_atomic(checkpoint_dir / RESUME_FILE, lambda tmp: np.savez_compressed(
+        tmp, allow_pickle=False, **arrays))
     return doc
 
 

@@ -86,3 +86,36 @@ def test_sb3_monitor_style_episode_info(tiles: list) -> None:
         _, _, dones, infos = venv.step(np.random.default_rng(1).integers(0, 3, (4, 3)))
         returns += [info["episode"]["r"] for info in infos if "episode" in info]
     assert returns and np.isfinite(safe_mean(returns))
+
+
+def test_state_round_trip_continues_the_episodes_in_flight(tiles: list) -> None:
+    n_envs, rng = 3, np.random.default_rng(1)
+    source = BatchedFleetVecEnv(tiles, n_envs, seed=7)
+    source.reset()
+    for _ in range(40):  # past the first episode ends: fresh tiles and spawns drawn
+        source.step(rng.integers(0, 3, (n_envs, 3)))
+    state = source.get_state()
+    assert isinstance(state["sim/cov"], np.ndarray) and state["sim/cov"].shape[0] == n_envs
+    assert len(state["rngs"]) == n_envs and isinstance(state["rngs"][0], dict)
+    target = BatchedFleetVecEnv(tiles, n_envs, seed=99)  # other seeds, never reset
+    target.seed(5)  # a pending seed is dropped by set_state
+    target.set_state(state)
+    for _ in range(60):
+        actions = rng.integers(0, 3, (n_envs, 3))
+        want, got = source.step(actions), target.step(actions)
+        for key in ("image", "vector"):
+            np.testing.assert_array_equal(got[0][key], want[0][key])
+        np.testing.assert_array_equal(got[1], want[1])
+        np.testing.assert_array_equal(got[2], want[2])
+        for a, b in zip(got[3], want[3], strict=True):
+            assert a.keys() == b.keys()
+            if "metrics" in a:
+                assert a["metrics"]["tile_id"] == b["metrics"]["tile_id"]
+                assert a["episode"]["r"] == b["episode"]["r"]
+    assert source.get_state()["rngs"] == target.get_state()["rngs"]
+
+
+def test_a_state_of_another_bank_is_refused(tiles: list) -> None:
+    state = BatchedFleetVecEnv(tiles, 2, seed=0).get_state()
+    with pytest.raises(ValueError, match=r"env state sim/poses: expected shape \(3, 3, 3\)"):
+        BatchedFleetVecEnv(tiles, 3, seed=0).set_state(state)
