@@ -639,7 +639,8 @@ class Train:
             same validation episodes (a fraction; discovery bought by covering less is not
             what the study compares). If none qualifies, the safest, then best-covering one is
             kept.
-        checkpoint_every_steps: A resumable checkpoint every this many decisions.
+        checkpoint_every_steps: A resumable checkpoint every this many decisions, taken at the
+            next rollout boundary (a multiple of ``ppo.n_steps × train.n_envs``).
         progress_bar: Show a tqdm progress bar on stderr.
     """
 

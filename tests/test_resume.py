@@ -23,6 +23,10 @@ import pytest
 import torch as th
 
 from floodrl.config import Params, Ppo, Train, replace
+from floodrl.experiment import callbacks
+from floodrl.experiment.callbacks import MODEL_FILE, RESUME_FILE, STATE_FILE, load_state
+from floodrl.experiment.resume import digests
+from floodrl.experiment.train import train_agent
 from floodrl.sim.fixtures import make_tile
 
 TILE_PX = 300  # 600 m tiles: short episodes, feasible spawns
@@ -51,9 +55,6 @@ def resume_params() -> Params:
 def run_training(out: Path, kill_at: int | None) -> None:
     """Train into ``out`` (``agent.zip``, ``ckpt/``, ``history.json``); with ``kill_at``, print a
     line when the checkpoint of that step is written and block until killed."""
-    from floodrl.experiment import callbacks
-    from floodrl.experiment.train import train_agent
-
     th.use_deterministic_algorithms(True)
     if kill_at is not None:
         save = callbacks.CheckpointCallback.save
@@ -121,6 +122,24 @@ def _assert_identical(a: Any, b: Any, where: str) -> None:
         assert a == b, where
 
 
+def test_a_torn_checkpoint_is_not_resumed(tmp_path: Path) -> None:
+    """state.json commits a checkpoint: a file changed after it (a kill between two writes)
+    makes the run start afresh, which, being deterministic, ends as a resume would."""
+    ckpt = tmp_path / "ckpt"
+    ckpt.mkdir()
+    (ckpt / MODEL_FILE).write_bytes(b"model of step 64")
+    (ckpt / RESUME_FILE).write_bytes(b"run state of step 64")
+    state = {"fingerprint": "f", "resume": {}, "files": digests(ckpt, (MODEL_FILE, RESUME_FILE))}
+    (ckpt / STATE_FILE).write_text(json.dumps(state))
+    assert load_state(ckpt, "f") == state
+    assert load_state(ckpt, "other") is None and not ckpt.exists()  # another configuration
+    ckpt.mkdir()
+    (ckpt / MODEL_FILE).write_bytes(b"model of step 96")  # written, then killed
+    (ckpt / RESUME_FILE).write_bytes(b"run state of step 64")
+    (ckpt / STATE_FILE).write_text(json.dumps(state))
+    assert load_state(ckpt, "f") is None and not ckpt.exists()
+
+
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("uninterrupted")
@@ -135,7 +154,7 @@ def test_a_run_killed_at_a_checkpoint_resumes_to_the_same_model(
     # 32: before the first validation and inside the critic warm-up; 96: after a validation,
     # a kept best model and the end of the warm-up.
     _kill_after_checkpoint(tmp_path, kill_at)
-    state = json.loads((tmp_path / "ckpt" / "state.json").read_text())
+    state = json.loads((tmp_path / "ckpt" / STATE_FILE).read_text())
     assert state["num_timesteps"] == kill_at and not (tmp_path / "agent.zip").exists()
     _finish(_start(tmp_path, None))
     resumed = json.loads((tmp_path / "history.json").read_text())
@@ -143,10 +162,10 @@ def test_a_run_killed_at_a_checkpoint_resumes_to_the_same_model(
     assert resumed["resumed_from"] == kill_at and expected["resumed_from"] == 0
     assert [row["step"] for row in expected["history"]] == [64.0, 128.0, 160.0]
     assert resumed["history"] == expected["history"]
-    for name in ("ckpt/model.zip", "agent.zip"):  # the final model and the kept one
+    for name in (f"ckpt/{MODEL_FILE}", "agent.zip"):  # the final model and the kept one
         _assert_identical(_weights(tmp_path / name), _weights(uninterrupted / name), name)
-    with np.load(tmp_path / "ckpt" / "resume.npz", allow_pickle=False) as got, \
-            np.load(uninterrupted / "ckpt" / "resume.npz", allow_pickle=False) as want:
+    with np.load(tmp_path / "ckpt" / RESUME_FILE, allow_pickle=False) as got, \
+            np.load(uninterrupted / "ckpt" / RESUME_FILE, allow_pickle=False) as want:
         assert got.files == want.files
         for key in want.files:  # generators, environments, normaliser at the end
             np.testing.assert_array_equal(got[key], want[key], err_msg=key)
