@@ -209,6 +209,7 @@ stages:
       - floodrl/experiment/baselines.py
       - floodrl/experiment/decomposition.py
       - floodrl/experiment/evaluate.py
+      - floodrl/experiment/headline.py
       - floodrl/experiment/methods.py
       - floodrl/experiment/prior_channels.py
       - floodrl/experiment/prior_model.py
@@ -266,6 +267,8 @@ stages:
           cache: false
       - reports/metrics.json:
           cache: false
+      - reports/headline.json:
+          cache: false
       - reports/eval/paired.json:
           cache: false
       - reports/eval/decomposition.json:
@@ -284,6 +287,7 @@ stages:
       - floodrl/experiment/decomposition.py
       - floodrl/experiment/evaluate.py
       - floodrl/experiment/figures.py
+      - floodrl/experiment/headline.py
       - floodrl/experiment/methods.py
       - floodrl/experiment/prior_channels.py
       - floodrl/experiment/prior_model.py
@@ -350,12 +354,12 @@ stages:
           cache: false
       - reports/mlflow/figures.json:
           cache: false
+# Only the headline (about 15 numbers, floodrl/experiment/headline.py) is a DVC metric, so
+# `dvc metrics show/diff` and `dvc exp show` list results, not timings. The detail
+# (reports/metrics.json, reports/eval/paired.json, the train/fusion/tiles reports with their
+# seconds, wall_s and steps_per_s) are plain outputs of their stages.
 metrics:
-  - reports/fusion_metrics.json
-  - reports/tiles_metrics.json
-  - reports/train/metrics.json
-  - reports/metrics.json
-  - reports/eval/paired.json
+  - reports/headline.json
 plots:
   - reports/figures/fig1_tile.png
   - Time to discovery (test tiles):

@@ -36,6 +36,7 @@ EPISODES = Path("reports/eval/episodes.csv")
 CURVES = Path("reports/eval/curves.npz")
 DISCOVERY_CURVE = Path("reports/eval/discovery_curve.csv")
 METRICS = Path("reports/metrics.json")
+HEADLINE = Path("reports/headline.json")  # the ~15 numbers dvc.yaml declares as metrics
 PAIRED = Path("reports/eval/paired.json")
 DECOMPOSITION = Path("reports/eval/decomposition.json")
 DECOMPOSITION_MD = Path("reports/eval/decomposition.md")

@@ -18,6 +18,7 @@ stages:
       - floodrl/experiment/decomposition.py
       - floodrl/experiment/evaluate.py
       - floodrl/experiment/figures.py
+      - floodrl/experiment/headline.py
       - floodrl/experiment/hpo.py
       - floodrl/experiment/hpo_figure.py
       - floodrl/experiment/hpo_objective.py

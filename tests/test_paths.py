@@ -84,7 +84,8 @@ def test_the_stages_write_where_dvc_yaml_says() -> None:
             paths.TRAIN_HISTORY.as_posix(), paths.TRAIN_METRICS.as_posix(),
             paths.run_record("train").as_posix()} == outs["train"]
     assert {paths.BASELINES_DIR.as_posix(), paths.EPISODES.as_posix(), paths.CURVES.as_posix(),
-            paths.DISCOVERY_CURVE.as_posix(), paths.METRICS.as_posix(), paths.PAIRED.as_posix(),
+            paths.DISCOVERY_CURVE.as_posix(), paths.METRICS.as_posix(), paths.HEADLINE.as_posix(),
+            paths.PAIRED.as_posix(),
             paths.DECOMPOSITION.as_posix(), paths.DECOMPOSITION_MD.as_posix(),
             paths.run_record("evaluate").as_posix()} == outs["evaluate"]
     assert ({(paths.FIGURES_DIR / name).as_posix() for name in paths.FIGURE_FILES.values()}

@@ -5,7 +5,8 @@
 (:func:`floodrl.experiment.rollout.run_episodes`), so they meet identical spawns, physics and
 scoring, and adds the cross-tile adaptation columns (:mod:`floodrl.experiment.replay`).
 :func:`run_evaluate` writes the per-episode table (``reports/eval/episodes.csv``), its summary
-(``reports/metrics.json``, :func:`floodrl.experiment.stats.summarize`), the paired differences
+(``reports/metrics.json``, :func:`floodrl.experiment.stats.summarize`) and its headline
+(``reports/headline.json``, :mod:`floodrl.experiment.headline`), the paired differences
 and the decomposition of the agent's gain, and logs them to MLflow.
 """
 
@@ -24,6 +25,7 @@ from floodrl import paths
 from floodrl.config import Params
 from floodrl.experiment.baselines import BaselineArtifacts, all_pairs, fit_baselines
 from floodrl.experiment.decomposition import decompose, markdown_table
+from floodrl.experiment.headline import headline
 from floodrl.experiment.methods import (
     AGENT,
     LAWNMOWER,
@@ -45,7 +47,7 @@ from floodrl.tile import Tile
 CSV_FLOAT_FORMAT = "%.6g"
 # Everything the stage writes, as one set (dvc.yaml's outs of ``evaluate``).
 EVALUATE_OUTPUTS = (paths.EPISODES, paths.CURVES, paths.DISCOVERY_CURVE, paths.METRICS,
-                    paths.PAIRED, paths.DECOMPOSITION, paths.DECOMPOSITION_MD,
+                    paths.HEADLINE, paths.PAIRED, paths.DECOMPOSITION, paths.DECOMPOSITION_MD,
                     paths.BASELINES_DIR, paths.run_record("evaluate"))
 
 
@@ -149,7 +151,9 @@ def run_evaluate(params: Params, root: Path) -> dict[str, Any]:
     """Stage ``evaluate``: every test tile × ``evaluate.n_seeds`` seeds, agent and Lawnmower.
 
     Writes ``reports/eval/episodes.csv`` (one row per episode), ``reports/eval/curves.npz``,
-    ``reports/eval/discovery_curve.csv`` (Fig. 5 data), ``reports/metrics.json``,
+    ``reports/eval/discovery_curve.csv`` (Fig. 5 data), ``reports/metrics.json``, its headline
+    ``reports/headline.json`` (the only file dvc.yaml declares as metrics,
+    :mod:`floodrl.experiment.headline`),
     ``reports/eval/paired.json`` (every method minus the Lawnmower on the same episodes),
     ``reports/eval/decomposition.json`` and ``.md`` (the agent's gain split into path fit and
     adaptation, :mod:`floodrl.experiment.decomposition`) and ``reports/mlflow/evaluate.json``.
@@ -173,6 +177,8 @@ def run_evaluate(params: Params, root: Path) -> dict[str, Any]:
                              out[paths.DISCOVERY_CURVE], float_format=CSV_FLOAT_FORMAT)
             summary = summarize(table.rows, params.evaluate.confidence)
             write_json_atomic(out[paths.METRICS], summary)
+            write_json_atomic(out[paths.HEADLINE], headline(summary, table.rows,
+                                                            params.evaluate.confidence))
             paired = paired_differences(table.rows, LAWNMOWER, params.evaluate.confidence)
             write_json_atomic(out[paths.PAIRED], paired)
             if "cross_tile_discovery" in table.rows:
@@ -185,7 +191,8 @@ def run_evaluate(params: Params, root: Path) -> dict[str, Any]:
             _log_nested("paired/", paired)
             _log_nested("", summary)
             log_metrics({"eval_wall_s": wall, "n_episodes": float(len(table.rows))})
-            log_artifacts([out[path] for path in (paths.METRICS, paths.PAIRED, paths.EPISODES,
-                                                  paths.DISCOVERY_CURVE, paths.DECOMPOSITION,
-                                                  paths.DECOMPOSITION_MD)], "eval")
+            log_artifacts([out[path] for path in (paths.METRICS, paths.HEADLINE, paths.PAIRED,
+                                                  paths.EPISODES, paths.DISCOVERY_CURVE,
+                                                  paths.DECOMPOSITION, paths.DECOMPOSITION_MD)],
+                          "eval")
     return summary
