@@ -88,19 +88,20 @@ def headline(summary: Mapping[str, Mapping[str, Mapping[str, Mapping[str, float 
     best = best_baseline(summary)
     # The gains first: ``dvc exp show`` lists a metrics file's keys in file order, left to right.
     out: dict[str, Any] = {"gain": {}}
+    references = {LAWNMOWER: LAWNMOWER, "best_baseline": best}
     for reference, metrics in GAINS.items():
-        method = best if reference == "best_baseline" else reference
-        if method is None:
+        against = references[reference]
+        if against is None:
             continue
-        pair = episodes[episodes["method"].isin((AGENT, method))]
-        diff = paired_differences(pair, method, confidence, metrics, groups=(GROUP,))
+        pair = episodes[episodes["method"].isin((AGENT, against))]
+        diff = paired_differences(pair, against, confidence, metrics, groups=(GROUP,))
         agent = diff[GROUP][AGENT]
         out["gain"][f"agent_vs_{reference}"] = {
             key: _round(agent[metric][stat]) for metric in metrics
             for key, stat in ((metric, "mean"), (f"{metric}_ci95", "ci95"))}
-    for name, method in ((AGENT, AGENT), (LAWNMOWER, LAWNMOWER), ("best_baseline", best)):
-        if method is not None:
-            out[name] = {metric: _round(group[method][metric]["mean"]) for metric in ABSOLUTE}
+    for name, flown in ((AGENT, AGENT), *references.items()):
+        if flown is not None:
+            out[name] = {metric: _round(group[flown][metric]["mean"]) for metric in ABSOLUTE}
     if best is not None:
         out["best_baseline"]["method"] = best
     return out
