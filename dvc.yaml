@@ -8,6 +8,7 @@ stages:
   params:
     cmd: python -m pipeline.params
     deps:
+      - floodrl/__init__.py
       - floodrl/cli.py
       - floodrl/config.py
       - floodrl/io.py
@@ -20,6 +21,7 @@ stages:
   fetch:
     cmd: python -m pipeline.fetch
     deps:
+      - floodrl/__init__.py
       - floodrl/cli.py
       - floodrl/config.py
       - floodrl/geo/ahr2021.py
@@ -52,6 +54,7 @@ stages:
   vectors:
     cmd: python -m pipeline.vectors
     deps:
+      - floodrl/__init__.py
       - floodrl/cli.py
       - floodrl/config.py
       - floodrl/geo/ahr2021.py
@@ -89,6 +92,7 @@ stages:
   tiles:
     cmd: python -m pipeline.tiles
     deps:
+      - floodrl/__init__.py
       - floodrl/cli.py
       - floodrl/config.py
       - floodrl/geo/ahr2021.py
@@ -131,6 +135,7 @@ stages:
   train:
     cmd: python -m pipeline.train
     deps:
+      - floodrl/__init__.py
       - floodrl/cli.py
       - floodrl/config.py
       - floodrl/experiment/__init__.py
@@ -203,6 +208,7 @@ stages:
   evaluate:
     cmd: python -m pipeline.evaluate
     deps:
+      - floodrl/__init__.py
       - floodrl/cli.py
       - floodrl/config.py
       - floodrl/experiment/__init__.py
@@ -280,6 +286,7 @@ stages:
   figures:
     cmd: python -m pipeline.figures
     deps:
+      - floodrl/__init__.py
       - floodrl/cli.py
       - floodrl/config.py
       - floodrl/experiment/__init__.py
@@ -374,7 +381,8 @@ plots:
       x: step
       y:
         reports/train/history.csv: [discovery, coverage, crash_rate]
-      x_label: training decisions
+      x_label: training decisions (agent steps)
+      y_label: validation score (fraction of episodes or area)
   - reports/figures/fig1_layers.png
   - reports/figures/fig2_observation.png
   - reports/figures/fig3_spawns.png

@@ -4,11 +4,14 @@
 # Extra workers on other machines: python -m pipeline.hpo --storage postgresql://... --search-only
 # The study itself (hpo/optuna.db) and trial work folders (hpo/work/) persist between runs and
 # are not DVC outputs, so an interrupted search continues where it stopped.
+# Until it has run, `dvc status` lists this stage's outputs as deleted (DVC checks every
+# dvc.yaml of the repository); `dvc status dvc.yaml` checks the default pipeline alone.
 stages:
   hpo:
     wdir: ..
     cmd: python -m pipeline.hpo
     deps:
+      - floodrl/__init__.py
       - floodrl/cli.py
       - floodrl/config.py
       - floodrl/experiment/__init__.py
@@ -85,14 +88,12 @@ stages:
       - reports/hpo/mlflow.json:
           cache: false
       - models/hpo_agent.zip
-    metrics:
+      # Plain outs, not metrics/plots: DVC reads every dvc.yaml of the repository, so on a clone
+      # where the search never ran, declared metrics/plots made every `dvc metrics show` and
+      # `dvc plots show` warn "failed to load". The selection and front are in the HPO report.
       - reports/hpo/selection.json:
           cache: false
-    plots:
       - reports/hpo/pareto_front.csv:
           cache: false
-          template: scatter
-          x: coverage
-          y: discovery
       - reports/hpo/fig4_candidates.png:
           cache: false

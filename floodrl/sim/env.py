@@ -68,6 +68,7 @@ from scipy import ndimage
 
 from floodrl.config import Fleet, Observation, Reward, Sensor, Spawn
 from floodrl.sim import kernels
+from floodrl.sim.fixtures import make_tile
 from floodrl.sim.motion import Physics
 from floodrl.sim.render import render_episode
 from floodrl.sim.shield import SafetyShield
@@ -79,6 +80,8 @@ GRADE_VALUES = (0, 128, 192, 255)
 CRASH_CAUSES = {kernels.CRASH_NONE: "", kernels.CRASH_BORDER: "border",
                 kernels.CRASH_SEPARATION: "separation"}
 CHANNELS = ("dem", "infra", "flood_damage", "coverage")
+# The tile of ``FleetCoverageEnv()`` without ``tiles``: a generated village, 500 px × 2 m (1 km).
+DEFAULT_TILE_PX, DEFAULT_TILE_SEED = 500, 0
 # Defaults of the paper (the dataclasses are frozen, so sharing one instance is safe).
 DEFAULT_FLEET, DEFAULT_SENSOR, DEFAULT_OBSERVATION = Fleet(), Sensor(), Observation()
 DEFAULT_REWARD, DEFAULT_SPAWN = Reward(), Spawn()
@@ -471,7 +474,9 @@ class FleetCoverageEnv(gym.Env[dict[str, NDArray[Any]], NDArray[np.int64]]):
     Args:
         tiles: Tiles of one shape and resolution (e.g. from :func:`floodrl.sim.fixtures.make_tile`
             or the tile store). Without ``options["tile_index"]`` each episode draws one
-            uniformly from the env's RNG.
+            uniformly from the env's RNG. None (the default, so that
+            ``gymnasium.make("floodrl/FleetCoverage-v0")`` works as written) flies one generated
+            village tile (:data:`DEFAULT_TILE_PX` pixels of 2 m, seed :data:`DEFAULT_TILE_SEED`).
         fleet: Fleet parameters (N, speed, yaw rate, dt, action repeat, horizon, separation).
         sensor: Sensor footprint.
         observation: Crop size and coverage window.
@@ -490,10 +495,12 @@ class FleetCoverageEnv(gym.Env[dict[str, NDArray[Any]], NDArray[np.int64]]):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 5}
 
-    def __init__(self, tiles: Sequence[Tile], fleet: Fleet = DEFAULT_FLEET,
+    def __init__(self, tiles: Sequence[Tile] | None = None, fleet: Fleet = DEFAULT_FLEET,
                  sensor: Sensor = DEFAULT_SENSOR, observation: Observation = DEFAULT_OBSERVATION,
                  reward: Reward = DEFAULT_REWARD, spawn: Spawn = DEFAULT_SPAWN,
                  spawn_mode: str = "uniform_sector", render_mode: str | None = None) -> None:
+        if tiles is None:
+            tiles = [make_tile("village", DEFAULT_TILE_PX, DEFAULT_TILE_SEED)]
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode: unknown mode {render_mode!r}; expected None or "
                              "'rgb_array'")

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import subprocess
+import sys
 import warnings
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -51,6 +54,26 @@ def test_gymnasium_check_env(village: Tile) -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         gym_check_env(env.unwrapped)
+
+
+def test_import_floodrl_registers_the_env() -> None:
+    """``import floodrl`` alone registers the id, without importing the simulator."""
+    code = ("import sys, gymnasium, floodrl; "
+            "assert floodrl.ENV_ID == 'floodrl/FleetCoverage-v0' in gymnasium.registry; "
+            "assert 'floodrl.sim' not in sys.modules, 'registration imported the simulator'")
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).parents[2])
+
+
+def test_make_without_arguments_and_check_env() -> None:
+    """The README's one-liner: a working env on a generated tile, as Gymnasium checks it."""
+    env = gym.make(ENV_ID)
+    assert env.unwrapped.sim.tiles[0].tile_id == "fixture-village-0"  # type: ignore[attr-defined]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        gym_check_env(env.unwrapped)
+    obs, _ = env.reset(seed=0)
+    _, reward, _, _, _ = env.step(np.ones(3, np.int64))
+    assert obs in env.observation_space and np.isfinite(reward)
 
 
 def test_sb3_check_env(village: Tile) -> None:
