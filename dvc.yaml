@@ -8,6 +8,7 @@ stages:
   params:
     cmd: python -m pipeline.params
     deps:
+      - floodrl/__init__.py
       - floodrl/cli.py
       - floodrl/config.py
       - floodrl/io.py
@@ -20,6 +21,7 @@ stages:
   fetch:
     cmd: python -m pipeline.fetch
     deps:
+      - floodrl/__init__.py
       - floodrl/cli.py
       - floodrl/config.py
       - floodrl/geo/ahr2021.py
@@ -52,6 +54,7 @@ stages:
   vectors:
     cmd: python -m pipeline.vectors
     deps:
+      - floodrl/__init__.py
       - floodrl/cli.py
       - floodrl/config.py
       - floodrl/geo/ahr2021.py
@@ -89,6 +92,7 @@ stages:
   tiles:
     cmd: python -m pipeline.tiles
     deps:
+      - floodrl/__init__.py
       - floodrl/cli.py
       - floodrl/config.py
       - floodrl/geo/ahr2021.py
@@ -131,6 +135,7 @@ stages:
   train:
     cmd: python -m pipeline.train
     deps:
+      - floodrl/__init__.py
       - floodrl/cli.py
       - floodrl/config.py
       - floodrl/experiment/__init__.py
@@ -204,12 +209,14 @@ stages:
   evaluate:
     cmd: python -m pipeline.evaluate
     deps:
+      - floodrl/__init__.py
       - floodrl/cli.py
       - floodrl/config.py
       - floodrl/experiment/__init__.py
       - floodrl/experiment/baselines.py
       - floodrl/experiment/decomposition.py
       - floodrl/experiment/evaluate.py
+      - floodrl/experiment/headline.py
       - floodrl/experiment/methods.py
       - floodrl/experiment/prior_channels.py
       - floodrl/experiment/prior_model.py
@@ -267,6 +274,8 @@ stages:
           cache: false
       - reports/metrics.json:
           cache: false
+      - reports/headline.json:
+          cache: false
       - reports/eval/paired.json:
           cache: false
       - reports/eval/decomposition.json:
@@ -278,6 +287,7 @@ stages:
   figures:
     cmd: python -m pipeline.figures
     deps:
+      - floodrl/__init__.py
       - floodrl/cli.py
       - floodrl/config.py
       - floodrl/experiment/__init__.py
@@ -285,6 +295,7 @@ stages:
       - floodrl/experiment/decomposition.py
       - floodrl/experiment/evaluate.py
       - floodrl/experiment/figures.py
+      - floodrl/experiment/headline.py
       - floodrl/experiment/methods.py
       - floodrl/experiment/prior_channels.py
       - floodrl/experiment/prior_model.py
@@ -351,12 +362,12 @@ stages:
           cache: false
       - reports/mlflow/figures.json:
           cache: false
+# Only the headline (about 15 numbers, floodrl/experiment/headline.py) is a DVC metric, so
+# `dvc metrics show/diff` and `dvc exp show` list results, not timings. The detail
+# (reports/metrics.json, reports/eval/paired.json, the train/fusion/tiles reports with their
+# seconds, wall_s and steps_per_s) are plain outputs of their stages.
 metrics:
-  - reports/fusion_metrics.json
-  - reports/tiles_metrics.json
-  - reports/train/metrics.json
-  - reports/metrics.json
-  - reports/eval/paired.json
+  - reports/headline.json
 plots:
   - reports/figures/fig1_tile.png
   - Time to discovery (test tiles):
@@ -371,7 +382,8 @@ plots:
       x: step
       y:
         reports/train/history.csv: [discovery, coverage, crash_rate]
-      x_label: training decisions
+      x_label: training decisions (agent steps)
+      y_label: validation score (fraction of episodes or area)
   - reports/figures/fig1_layers.png
   - reports/figures/fig2_observation.png
   - reports/figures/fig3_spawns.png
