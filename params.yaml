@@ -48,6 +48,7 @@ fusion:
   fallback_size_m: 12.0          # square footprint for unmatched points
 tiles:
   min_aoi_fraction: 0.25
+  min_osm_coverage: 0.0          # keep tiles with this fraction inside the OSM extent (0 = all)
   important_min_damage_px: 1000  # damage pixels (2 m, i.e. 4,000 m² of footprint) for "important"
   split_seed: 7
   val:

@@ -391,9 +391,15 @@ class SplitCounts:
 
 @_section("tiles")
 class Tiles:
-    """Tile selection and the stratified split."""
+    """Tile selection and the stratified split.
+
+    ``min_osm_coverage`` keeps only tiles with at least this fraction of their area inside the
+    OSM source's extent (its ``.osm`` ``<bounds>``, else the hull of its features), so a partial
+    OSM source does not make the tiles outside it look empty of buildings; 0 keeps all.
+    """
 
     min_aoi_fraction: Fraction = 0.25
+    min_osm_coverage: Fraction = 0.0
     important_min_damage_px: PositiveInt = 1000
     split_seed: Int = 7
     val: SplitCounts = field(default_factory=lambda: SplitCounts(important=2, empty=2))

@@ -17,6 +17,7 @@ import numpy as np
 import pandas as pd
 import pyogrio
 import shapely
+from numpy.typing import NDArray
 from tqdm.auto import tqdm
 
 from floodrl.config import Fusion, Grid, Tiles
@@ -38,7 +39,8 @@ from floodrl.io import atomic_path
 from floodrl.tile import INFRA_BUILDING
 
 logger = logging.getLogger(__name__)
-VECTOR_LAYERS = ("aoi", "targets", "buildings", "roads", "water", "flood")
+VECTOR_LAYERS = ("aoi", "targets", "buildings", "roads", "water", "flood", "osm_extent")
+NO_SOURCE = "none"
 
 
 @dataclass
@@ -47,11 +49,15 @@ class AoiVectors:
 
     Attributes:
         aoi: Assessed-area polygons (union of the EMS products' AOIs).
-        targets: Fused damage footprints with ``grade`` (1–3), ``source`` and ``n_points``.
-        buildings: All building footprints (OSM), possibly empty.
-        roads: Road polygons (buffered centre lines).
+        targets: Fused damage footprints with ``grade`` (1–3), ``source`` and ``n_points``:
+            the ``damage`` layer, and nothing else.
+        buildings: All building footprints of a building source (OSM), possibly empty, with a
+            ``source`` column; never made from the damage points.
+        roads: Road polygons (buffered centre lines; geometry only).
         water: Water polygons.
         flood: Flood-extent polygons.
+        osm_extent: The area the OSM source describes (0 or 1 polygon) with a ``kind`` column
+            (``bounds`` or ``hull``, see :class:`~floodrl.geo.sources.OsmLayers`).
     """
 
     aoi: gpd.GeoDataFrame
@@ -60,6 +66,24 @@ class AoiVectors:
     roads: gpd.GeoDataFrame
     water: gpd.GeoDataFrame
     flood: gpd.GeoDataFrame
+    osm_extent: gpd.GeoDataFrame | None = None
+
+    @property
+    def building_source(self) -> str:
+        """``"osm"`` (or the building sources, joined by ``+``) or ``"none"``."""
+        if not len(self.buildings):
+            return NO_SOURCE
+        if "source" not in self.buildings.columns:
+            return "osm"
+        return "+".join(sorted({str(v) for v in self.buildings["source"]}))
+
+    @property
+    def extent_kind(self) -> str:
+        """How the OSM extent was found (``bounds`` / ``hull``), or ``"none"``."""
+        extent = self.osm_extent
+        if extent is None or not len(extent):
+            return NO_SOURCE
+        return str(extent["kind"].iloc[0])
 
 
 def _concat(frames: list[gpd.GeoDataFrame], crs: str) -> gpd.GeoDataFrame:
@@ -69,38 +93,65 @@ def _concat(frames: list[gpd.GeoDataFrame], crs: str) -> gpd.GeoDataFrame:
     return gpd.GeoDataFrame(pd.concat(frames, ignore_index=True), geometry="geometry", crs=crs)
 
 
+def _extent_frame(sources: Sources, crs: str) -> gpd.GeoDataFrame:
+    """The OSM extent as a 0- or 1-row frame with its ``kind``."""
+    osm = sources.osm
+    if osm is None or osm.extent is None:
+        return gpd.GeoDataFrame({"kind": pd.Series([], dtype=str)},
+                                geometry=gpd.GeoSeries([], crs=crs), crs=crs)
+    return gpd.GeoDataFrame({"kind": [osm.extent_kind]}, geometry=[osm.extent], crs=crs)
+
+
 def fuse_sources(sources: Sources, fusion: Fusion, grid: Grid) -> tuple[AoiVectors, dict[str, Any]]:
     """Fuse damage points with building footprints and collect the context layers.
 
-    Roads and water come from OSM when an OSM source exists, else from the EMS layers.
+    Each source gives what it has (:meth:`~floodrl.geo.sources.Sources.layer_sources`): roads
+    and water from OSM where it holds them, else from the EMS layers; buildings only from OSM.
+    The EMS points are targets: they never become buildings (their squares live in
+    ``targets``, the damage layer, only).
 
     Returns:
-        ``(vectors, metrics)``; metrics hold the fusion counts and the source notes.
+        ``(vectors, metrics)``; metrics hold the fusion counts (``matched_within``,
+        ``matched_nearest``, ``fallback``), ``building_source``, ``buildings`` (count per
+        source), ``layer_sources``, the OSM extent (``osm_extent``: kind, ``osm_extent_km2``)
+        and the source notes.
     """
     crs = grid.crs
     points = pd.concat([p.points for p in sources.ems], ignore_index=True)
     points = gpd.GeoDataFrame(points, geometry="geometry", crs=crs)
-    buildings = sources.osm.buildings if sources.osm is not None else None
+    layer_sources = sources.layer_sources()
+    osm = sources.osm
+    buildings = _concat([osm.buildings] if osm is not None else [], crs)
+    buildings["source"] = "osm"
     targets, stats = fuse_damage(
-        points, buildings, fusion.max_distance_m, fusion.fallback_size_m, grid.resolution_m
+        points, buildings if len(buildings) else None, fusion.max_distance_m,
+        fusion.fallback_size_m, grid.resolution_m
     )
-    if sources.osm is not None:
-        roads, water = sources.osm.roads, sources.osm.water
-    else:
-        roads = _concat([p.roads for p in sources.ems], crs)
-        water = _concat([p.water for p in sources.ems], crs)
+    context = {}
+    for layer in ("roads", "water"):
+        if layer_sources[layer] == "osm" and osm is not None:
+            context[layer] = _concat([getattr(osm, layer)], crs)
+        else:
+            context[layer] = _concat([getattr(p, layer) for p in sources.ems], crs)
     vectors = AoiVectors(
         aoi=_concat([p.aoi for p in sources.ems], crs),
         targets=targets,
-        buildings=_concat([buildings] if buildings is not None else [], crs),
-        roads=_concat([roads], crs),
-        water=_concat([water], crs),
+        buildings=buildings,
+        roads=context["roads"],
+        water=context["water"],
         flood=_concat([p.flood for p in sources.ems], crs),
+        osm_extent=_extent_frame(sources, crs),
     )
+    extent = vectors.osm_extent
     metrics: dict[str, Any] = {
         **stats.as_dict(),
         "points_raw": int(sum(p.n_points_raw for p in sources.ems)),
-        "osm_buildings": len(vectors.buildings),
+        "building_source": vectors.building_source,
+        "buildings": {vectors.building_source: len(buildings)} if len(buildings) else {},
+        "layer_sources": layer_sources,
+        "osm_extent": vectors.extent_kind,
+        "osm_extent_km2": round(float(extent.area.sum()) / 1e6, 3) if extent is not None
+        else 0.0,
         "products": [p.name for p in sources.ems],
         "notes": list(sources.warnings),
     }
@@ -128,6 +179,11 @@ def read_vectors(path: Path) -> AoiVectors:
     """
     if not path.exists():
         raise SourceError(f"{path}: fused vectors not found (run `dvc repro vectors`)")
+    present = {str(name) for name in pyogrio.list_layers(path)[:, 0]}
+    missing = [name for name in VECTOR_LAYERS if name not in present]
+    if missing:
+        raise SourceError(f"{path}: layer {missing[0]} missing (written by an older floodrl; "
+                          "run `dvc repro vectors`)")
     layers = {name: pyogrio.read_dataframe(path, layer=name) for name in VECTOR_LAYERS}
     if not (shapely.area(layers["aoi"].geometry.values) > 0).any():
         raise SourceError(f"{path}: layer aoi holds no polygon with an area")
@@ -151,6 +207,26 @@ def _tile_table(grid: AoiGrid, indices: np.ndarray) -> pd.DataFrame:
     )
 
 
+def infra_buildings(vectors: AoiVectors) -> gpd.GeoDataFrame:
+    """The polygons of the infra layer's building band: the building sources' footprints only.
+
+    Never the targets: EMS damage points (and the fallback squares made of them) mark damaged
+    buildings only, so a building band drawn from them would be the damage layer itself
+    (tests/test_leak.py).
+    """
+    return vectors.buildings
+
+
+def tile_osm_coverage(grid: AoiGrid, extent: gpd.GeoDataFrame | None) -> NDArray[np.float64]:
+    """``(n_tiles,)`` fraction of each grid tile's area inside the OSM extent (0 without one)."""
+    if extent is None or not len(extent):
+        return np.zeros(grid.n_tiles)
+    bounds = np.array([grid.tile_bounds(i) for i in range(grid.n_tiles)]).reshape(-1, 4)
+    boxes = shapely.box(bounds[:, 0], bounds[:, 1], bounds[:, 2], bounds[:, 3])
+    area = shapely.area(shapely.intersection(boxes, shapely.union_all(extent.geometry.values)))
+    return np.clip(area / grid.tile_size_m**2, 0.0, 1.0)
+
+
 def build_tileset(
     vectors: AoiVectors,
     dem_paths: list[Path],
@@ -169,12 +245,15 @@ def build_tileset(
 
     Returns:
         ``(kept, all_tiles, metrics)``: the kept tiles with layers and their split; a table of
-        every grid tile (``split = "excluded"`` for those below ``tiles.min_aoi_fraction``);
-        summary metrics.
+        every grid tile (``split = "excluded"`` for those below ``tiles.min_aoi_fraction`` or
+        ``tiles.min_osm_coverage``), with ``osm_coverage`` (fraction of the tile inside the OSM
+        extent), ``osm_extent`` (``bounds`` / ``hull`` / ``none``) and ``building_source``
+        (the building source where the tile meets the OSM extent, else ``none``); summary
+        metrics.
 
     Raises:
-        TileSetError: If no tile has enough of its area inside the AOI, or the split cannot
-            be drawn.
+        TileSetError: If no tile has enough of its area inside the AOI (and the OSM extent),
+            or the split cannot be drawn.
     """
     grid = aoi_grid(
         vectors.aoi.geometry.values,
@@ -188,18 +267,25 @@ def build_tileset(
     steps.set_postfix_str("aoi")
     aoi_canvas = burn(grid, [(vectors.aoi, 1)])
     aoi_fraction = tile_sums(aoi_canvas, grid) / px
-    keep = np.flatnonzero((aoi_fraction >= tiles_config.min_aoi_fraction) & (aoi_fraction > 0))
-    if keep.size == 0:
+    in_aoi = (aoi_fraction >= tiles_config.min_aoi_fraction) & (aoi_fraction > 0)
+    if not in_aoi.any():
         raise TileSetError(
             f"AOI overlaps no tile with at least tiles.min_aoi_fraction="
             f"{tiles_config.min_aoi_fraction} of its area inside "
             f"(largest: {aoi_fraction.max():.3f})"
         )
+    osm_coverage = tile_osm_coverage(grid, vectors.osm_extent)
+    keep = np.flatnonzero(in_aoi & (osm_coverage >= tiles_config.min_osm_coverage))
+    if keep.size == 0:
+        raise TileSetError(
+            f"no tile inside the AOI has tiles.min_osm_coverage={tiles_config.min_osm_coverage} "
+            f"of its area inside the OSM extent ({vectors.extent_kind}; largest: "
+            f"{osm_coverage[in_aoi].max():.3f})"
+        )
     steps.update()
 
     steps.set_postfix_str("infra")
-    buildings = _concat([vectors.buildings, vectors.targets], grid.crs)
-    infra_canvas = burn_infra(grid, buildings, vectors.roads, vectors.water)
+    infra_canvas = burn_infra(grid, infra_buildings(vectors), vectors.roads, vectors.water)
     steps.update()
     steps.set_postfix_str("damage")
     damage_canvas = burn_damage(grid, vectors.targets)
@@ -244,6 +330,9 @@ def build_tileset(
     table["building_px"] = tile_sums(building_view.view(np.uint8), grid, 1)
     table["dem_coverage"] = 0.0
     table.loc[keep, "dem_coverage"] = valid.reshape(keep.size, -1).mean(axis=1)
+    table["osm_coverage"] = osm_coverage
+    table["osm_extent"] = vectors.extent_kind
+    table["building_source"] = np.where(osm_coverage > 0, vectors.building_source, NO_SOURCE)
     table["class"] = classify_tiles(
         table["damage_px"].to_numpy(), tiles_config.important_min_damage_px
     )
@@ -275,5 +364,13 @@ def build_tileset(
         },
         "damage_px": int(kept_table["damage_px"].sum()),
         "flood_px": int(kept_table["flood_px"].sum()),
+        "building_source": vectors.building_source,
+        "building_px": int(kept_table["building_px"].sum()),
+        "tiles_with_buildings": int((kept_table["building_px"] > 0).sum()),
+        "osm_extent": vectors.extent_kind,
+        "min_osm_coverage": float(tiles_config.min_osm_coverage),
+        "osm_covered_tiles": {
+            f">={q}": int((kept_table["osm_coverage"] >= q).sum()) for q in (0.01, 0.5, 0.99)
+        },
     }
     return kept, table, metrics

@@ -98,8 +98,8 @@ def prepare_scenario(
         dem = _local_path(data.local.dem, "data.local.dem", root)
         if osm is None:
             logger.warning(
-                "data.local.osm not set: roads/water from EMS layers, "
-                "fixed-size building footprints"
+                "data.local.osm not set: no buildings in the infra layer, roads/water from "
+                "EMS layers, fixed-size damage footprints"
             )
         if dem is None:
             logger.warning("data.local.dem not set: the terrain layer is 0 everywhere")

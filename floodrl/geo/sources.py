@@ -3,8 +3,13 @@
 * Copernicus EMS rapid-mapping vector products: a folder or a vector zip of GeoJSON or shapefile
   layers named ``<product>_<layer>_r<n>_v<n>.<ext>`` (``areaOfInterestA``, ``builtUpP``,
   ``observedEventA``, ``transportationL``, ``hydrographyA``, ``hydrographyL``).
-* OpenStreetMap: ``.osm`` / ``.osm.pbf`` (GDAL's OSM driver), or ``.gpkg`` / ``.geojson`` with
-  ``building``, ``highway``, ``waterway`` and ``natural`` columns (as osmnx writes them).
+* OpenStreetMap (or any all-buildings layer): ``.osm`` / ``.osm.pbf`` (GDAL's OSM driver), or
+  ``.gpkg`` / ``.geojson`` with ``building``, ``highway``, ``waterway`` and ``natural`` columns
+  (as osmnx writes them). A layer without any ``building`` tag is a building layer: its polygons
+  are buildings, tags or not (SpaceNet 8's OSM footprints carry only ``id`` and ``flooded``).
+  Each source supplies the layers it has; :func:`load_sources` says which one gave which. The
+  source's extent (the ``.osm`` ``<bounds>``, else the convex hull of its features) is kept, so
+  tiles outside it are not mistaken for tiles without buildings.
 * DEM: GeoTIFF (e.g. Copernicus GLO-30) or SRTM ``.hgt``, any CRS.
 
 Every reader returns GeoDataFrames in the target CRS and raises :class:`SourceError` with a
@@ -99,11 +104,23 @@ class EmsProduct:
 
 @dataclass
 class OsmLayers:
-    """OSM features in the target CRS (polygons; lines are buffered by their class width)."""
+    """OSM features in the target CRS (polygons; lines are buffered by their class width).
+
+    Attributes:
+        buildings: Building footprints (every building, damaged or not), possibly empty.
+        roads: Road polygons, possibly empty.
+        water: Water polygons, possibly empty.
+        extent: The area the source describes, one polygon in the target CRS (metres), or None
+            for a source with no feature and no bounds.
+        extent_kind: How ``extent`` was found: ``"bounds"`` (the ``.osm`` ``<bounds>`` element)
+            or ``"hull"`` (convex hull of the features, for GeoJSON / GPKG / PBF).
+    """
 
     buildings: gpd.GeoDataFrame
     roads: gpd.GeoDataFrame
     water: gpd.GeoDataFrame
+    extent: shapely.Geometry | None = None
+    extent_kind: str = "hull"
 
 
 @dataclass
@@ -121,6 +138,22 @@ class Sources:
     osm: OsmLayers | None
     dem_paths: list[Path] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+
+    def layer_sources(self) -> dict[str, str]:
+        """Which source gives each context layer: ``buildings`` ``"osm"`` or ``"none"`` (the
+        EMS damage points are targets, never buildings); ``roads`` and ``water`` ``"osm"`` where
+        the OSM source holds any, else ``"ems"`` (``transportationL`` geometry,
+        ``hydrographyA/L``) where a product holds any, else ``"none"``."""
+        osm = self.osm
+        out = {"buildings": "osm" if osm is not None and len(osm.buildings) else "none"}
+        for layer in ("roads", "water"):
+            if osm is not None and len(getattr(osm, layer)):
+                out[layer] = "osm"
+            elif any(len(getattr(p, layer)) for p in self.ems):
+                out[layer] = "ems"
+            else:
+                out[layer] = "none"
+        return out
 
 
 def _empty(crs: str) -> gpd.GeoDataFrame:
@@ -518,21 +551,36 @@ def _column(frame: pd.DataFrame, name: str) -> pd.Series:
     return pd.Series([""] * len(frame), index=frame.index, dtype="string")
 
 
+def _has_tag(frame: pd.DataFrame, name: str) -> bool:
+    """Whether any feature carries the OSM tag ``name`` (a column, or in ``other_tags``)."""
+    return bool((_column(frame, name) != "").any())
+
+
 def _classify_osm(frame: gpd.GeoDataFrame, crs: str) -> OsmLayers:
+    """Split OSM features into buildings, roads and water by their tags.
+
+    Without any ``building`` tag in the whole layer, every polygon that is not tagged as water
+    is a building (a footprint layer such as SpaceNet 8's, whose only columns are ``id`` and
+    ``flooded``; no attribute is read, the ``flooded`` label least of all).
+    """
     building = _column(frame, "building")
     highway = _column(frame, "highway")
     waterway = _column(frame, "waterway")
     natural = _column(frame, "natural")
     geometry_type = frame.geometry.geom_type
     is_area = geometry_type.isin(["Polygon", "MultiPolygon"])
-    buildings = frame[(building != "") & (building != "no") & is_area]
+    water_area = ((natural == "water") | (waterway == "riverbank")) & is_area
+    if (building != "").any():
+        buildings = frame[(building != "") & (building != "no") & is_area]
+    else:
+        buildings = frame[is_area & ~water_area]
     roads = frame[(highway != "") & ~is_area]
     road_widths = highway[roads.index].map(ROAD_WIDTH_M).fillna(DEFAULT_ROAD_WIDTH_M).to_numpy()
     water_lines = frame[(waterway != "") & ~is_area]
     water_widths = (
         waterway[water_lines.index].map(WATERWAY_WIDTH_M).fillna(DEFAULT_WATERWAY_WIDTH_M)
     ).to_numpy()
-    water_areas = frame[((natural == "water") | (waterway == "riverbank")) & is_area]
+    water_areas = frame[water_area]
     water = pd.concat(
         [_buffer_lines(water_lines, water_widths.astype(float)), water_areas[["geometry"]]],
         ignore_index=True,
@@ -546,12 +594,58 @@ def _classify_osm(frame: gpd.GeoDataFrame, crs: str) -> OsmLayers:
     )
 
 
+_BOUNDS = re.compile(r"<bounds\b([^>]*)/?>")
+_BOUND_ATTR = re.compile(r"""\b(minlat|minlon|maxlat|maxlon)\s*=\s*["']([^"']+)["']""")
+
+
+def osm_xml_bounds(path: Path, head_bytes: int = 1 << 16) -> tuple[float, float, float, float] | None:
+    """``(minlon, minlat, maxlon, maxlat)`` of the ``<bounds>`` element of an OSM XML file.
+
+    Only the file's head is read (the element comes before the first node in OSM XML 0.6).
+
+    Returns:
+        The bounds in degrees, or None when the head holds no complete, finite ``<bounds>``.
+    """
+    with open(path, "rb") as fh:
+        head = fh.read(head_bytes).decode("utf-8", errors="replace")
+    match = _BOUNDS.search(head)
+    if match is None:
+        return None
+    attrs = dict(_BOUND_ATTR.findall(match.group(1)))
+    try:
+        values = tuple(float(attrs[k]) for k in ("minlon", "minlat", "maxlon", "maxlat"))
+    except (KeyError, ValueError):
+        return None
+    minlon, minlat, maxlon, maxlat = values
+    if not np.isfinite(values).all() or maxlon <= minlon or maxlat <= minlat:
+        return None
+    return minlon, minlat, maxlon, maxlat
+
+
+def _bounds_polygon(bounds: tuple[float, float, float, float], crs: str) -> shapely.Geometry:
+    """A lon/lat box as one polygon in ``crs`` (edges densified: a box maps to a curved quad)."""
+    box = shapely.segmentize(shapely.box(*bounds), max_segment_length=0.001)
+    return gpd.GeoSeries([box], crs="EPSG:4326").to_crs(crs).iloc[0]
+
+
+def _hull(frame: gpd.GeoDataFrame) -> shapely.Geometry | None:
+    """Convex hull of all features (target CRS), or None without a feature with an area."""
+    if frame.empty:
+        return None
+    hull = shapely.convex_hull(shapely.union_all(frame.geometry.values))
+    return hull if shapely.area(hull) > 0 else None
+
+
 def read_osm(path: Path, crs: str) -> OsmLayers:
     """Read OSM buildings, highways and water from a local file.
 
+    A layer with no ``building`` tag at all is read as a building layer (every polygon not
+    tagged as water is a building; see :func:`_classify_osm`). The extent of the source is the
+    ``.osm`` ``<bounds>`` when the file has one, else the convex hull of its features.
+
     Args:
         path: ``.osm`` / ``.osm.pbf`` (read with GDAL's OSM driver) or ``.gpkg`` / ``.geojson``
-            with OSM tag columns.
+            with OSM tag columns, or a plain polygon layer of building footprints.
         crs: Target CRS.
 
     Raises:
@@ -579,7 +673,13 @@ def read_osm(path: Path, crs: str) -> OsmLayers:
         frame = read_vector(path, crs, "OSM features")
     else:
         raise SourceError(f"{path}: unsupported OSM format (use .osm, .osm.pbf, .gpkg, .geojson)")
-    return _classify_osm(frame, crs)
+    layers = _classify_osm(frame, crs)
+    bounds = osm_xml_bounds(path) if name.endswith(".osm") else None
+    if bounds is not None:
+        layers.extent, layers.extent_kind = _bounds_polygon(bounds, crs), "bounds"
+    else:
+        layers.extent, layers.extent_kind = _hull(frame), "hull"
+    return layers
 
 
 def load_sources(
@@ -587,9 +687,11 @@ def load_sources(
 ) -> Sources:
     """Read every source of a scenario.
 
-    Missing optional sources become warnings: without OSM, roads and water come from the EMS
-    ``transportationL`` / ``hydrography*`` layers and the fusion falls back to fixed squares;
-    without a DEM the terrain layer stays 0.
+    Missing optional sources become warnings: a layer the OSM source lacks (all of them without
+    one, or with a valid but empty file) comes from the EMS products (roads from
+    ``transportationL`` geometry, water from ``hydrographyA/L``); without buildings from OSM the
+    infra layer has no buildings and every damage point becomes a fixed square target; without a
+    DEM the terrain layer stays 0. :meth:`Sources.layer_sources` says which source gave which.
 
     Args:
         ems_paths: One or more EMS product folders or zips (at least one).
@@ -603,9 +705,14 @@ def load_sources(
     ems = [read_ems_product(Path(p), crs) for p in ems_paths]
     osm = None
     if osm_path is None:
-        notes.append("no OSM source: roads/water from EMS layers, fixed-size building footprints")
+        notes.append("no OSM source: no buildings in the infra layer, roads/water from EMS "
+                     "layers, fixed-size damage footprints")
     else:
         osm = read_osm(Path(osm_path), crs)
+        for layer in ("buildings", "roads", "water"):
+            if not len(getattr(osm, layer)):
+                fallback = "none" if layer == "buildings" else "the EMS layers"
+                notes.append(f"{osm_path}: OSM source holds no {layer}; {layer} from {fallback}")
     for path in dem_paths:
         if not Path(path).exists():
             raise SourceError(f"{path}: DEM file not found")
