@@ -53,6 +53,27 @@ def building(cx: float, cy: float, w: float = 12.0, h: float = 10.0) -> shapely.
     return shapely.box(cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2)
 
 
+def write_osm_xml(path: Path, bounds: tuple[float, float, float, float],
+             ways: tuple[tuple[shapely.Polygon, dict[str, str]], ...] = ()) -> Path:
+    """An OSM XML 0.6 file with ``<bounds>`` (metre box in EPSG:25832) and closed ways."""
+    corners = lonlat(shapely.box(*bounds)).bounds
+    lines = ['<?xml version="1.0" encoding="UTF-8"?>', '<osm version="0.6" generator="test">',
+             f'  <bounds minlat="{corners[1]:.7f}" minlon="{corners[0]:.7f}" '
+             f'maxlat="{corners[3]:.7f}" maxlon="{corners[2]:.7f}"/>']
+    node, way_lines = 1, []
+    for k, (polygon, tags) in enumerate(ways):
+        ring = list(lonlat(polygon).exterior.coords)[:-1]
+        ids = list(range(node, node + len(ring)))
+        lines += [f'  <node id="{i}" version="1" lat="{lat:.7f}" lon="{lon:.7f}"/>'
+                  for i, (lon, lat) in zip(ids, ring, strict=True)]
+        node += len(ring)
+        way_lines += [f'  <way id="{k + 1}" version="1">',
+                      *[f'    <nd ref="{i}"/>' for i in [*ids, ids[0]]],
+                      *[f'    <tag k="{a}" v="{b}"/>' for a, b in tags.items()], "  </way>"]
+    path.write_text("\n".join([*lines, *way_lines, "</osm>", ""]))
+    return path
+
+
 @pytest.fixture(scope="session")
 def tiny_aoi(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """A 3 × 2 km EMS product, an OSM GeoPackage and a DEM covering its western half.

@@ -17,7 +17,7 @@ from floodrl.geo.pipeline_stages import run_fetch, run_tiles, run_vectors
 from floodrl.geo.sources import SourceError, read_ems_product
 from floodrl.geo.tiles import TileSetError, read_tile_index, read_tiles
 
-from .conftest import EMS_REAL, SRTM_REAL
+from .conftest import EMS_REAL, SRTM_REAL, X0, Y0, building, write_osm_xml
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -71,6 +71,40 @@ def test_tiny_local_aoi_end_to_end(tiny_aoi: dict[str, Path], tmp_path: Path) ->
     coverage = dict(zip(index["tile_id"], index["dem_coverage"], strict=True))
     assert coverage["E360_N5591"] == 1.0 and 0.0 < coverage["E361_N5591"] < 1.0
     assert (tmp_path / paths.FIG1_TILE).stat().st_size > 10_000
+
+
+def test_min_osm_coverage_keeps_the_tiles_the_osm_bounds_cover(
+    tiny_aoi: dict[str, Path], tmp_path: Path
+) -> None:
+    """An OSM extract of the north-west tile only: its coverage is recorded per tile, and
+    ``tiles.min_osm_coverage`` keeps only that tile; no tile is covered without OSM."""
+    osm = write_osm_xml(tmp_path / "nw.osm", (X0 - 20, Y0 + 980, X0 + 1020, Y0 + 2020),
+                        ((building(X0 + 500, Y0 + 1500), {"building": "yes"}),))
+    local = {"ems": str(tiny_aoi["ems"]), "osm": str(osm)}
+    no_split = {"val": {"important": 0, "empty": 0}, "test": {"important": 0, "empty": 0}}
+    metrics = _run_all(_params(local, **no_split), tmp_path / "all")
+    index = read_tile_index(tmp_path / "all" / paths.TILE_INDEX)
+    coverage = dict(zip(index["tile_id"], index["osm_coverage"], strict=True))
+    assert coverage["E360_N5591"] == 1.0 and 0.0 < coverage["E361_N5591"] < 0.05
+    assert coverage["E362_N5590"] == 0.0
+    assert set(index["osm_extent"]) == {"bounds"}
+    source = dict(zip(index["tile_id"], index["building_source"], strict=True))
+    assert source["E360_N5591"] == "osm" and source["E362_N5590"] == "none"
+    assert metrics["kept_tiles"] == 6 and metrics["osm_covered_tiles"][">=0.5"] == 1
+    fusion = json.loads((tmp_path / "all" / paths.FUSION_METRICS).read_text())
+    assert fusion["layer_sources"] == {"buildings": "osm", "roads": "ems", "water": "ems"}
+
+    covered = _run_all(_params(local, min_osm_coverage=0.5, **no_split), tmp_path / "covered")
+    assert covered["kept_tiles"] == 1 and covered["min_osm_coverage"] == 0.5
+    kept = read_tile_index(tmp_path / "covered" / paths.TILE_INDEX)
+    assert list(kept.loc[kept["split"] != "excluded", "tile_id"]) == ["E360_N5591"]
+
+    params = _params({"ems": str(tiny_aoi["ems"])}, min_osm_coverage=0.5, **no_split)
+    run_fetch(params, tmp_path / "none", progress=False)
+    run_vectors(params, tmp_path / "none")
+    with pytest.raises(TileSetError, match=r"^no tile inside the AOI has tiles.min_osm_coverage="
+                       r"0.5 of its area inside the OSM extent \(none; largest: 0.000\)$"):
+        run_tiles(params, tmp_path / "none", progress=False)
 
 
 def test_aoi_that_overlaps_no_tile(tiny_aoi: dict[str, Path], tmp_path: Path) -> None:

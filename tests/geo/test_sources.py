@@ -1,5 +1,6 @@
 """Readers: reprojection, layer discovery in folders and zips, and bad input."""
 
+import json
 import zipfile
 from pathlib import Path
 
@@ -7,9 +8,18 @@ import geopandas as gpd
 import pytest
 import shapely
 
-from floodrl.geo.sources import SourceError, read_ems_product, read_osm, read_vector
+from floodrl.config import Fusion, Grid
+from floodrl.geo.build import fuse_sources
+from floodrl.geo.sources import (
+    SourceError,
+    load_sources,
+    osm_xml_bounds,
+    read_ems_product,
+    read_osm,
+    read_vector,
+)
 
-from .conftest import EMS_REAL, X0, Y0
+from .conftest import EMS_REAL, X0, Y0, building, lonlat, write_osm_xml
 
 CRS = "EPSG:25832"
 
@@ -85,3 +95,48 @@ def test_points_outside_aoi_are_warned_and_dropped(
         product = read_ems_product(tiny_aoi["ems"], CRS)
     assert "1 damage points outside the AOI dropped" in caplog.text
     assert product.n_points_raw == 7
+
+
+def test_osm_bounds_are_the_extent(tmp_path: Path) -> None:
+    box = (X0, Y0 + 1000, X0 + 1000, Y0 + 2000)
+    osm = write_osm_xml(tmp_path / "x.osm", box, ((building(X0 + 500, Y0 + 1500),
+                                                   {"building": "yes"}),))
+    layers = read_osm(osm, CRS)
+    assert layers.extent_kind == "bounds" and len(layers.buildings) == 1
+    assert layers.extent is not None and layers.extent.contains(shapely.box(*box).buffer(-5))
+    lon_lat = osm_xml_bounds(osm)
+    assert lon_lat is not None and 7.0 < lon_lat[0] < lon_lat[2] < 7.1
+
+
+def test_a_valid_empty_osm_file_keeps_the_ems_roads_and_water(tiny_aoi: dict[str, Path],
+                                                              tmp_path: Path) -> None:
+    """Was: 0 roads and 0 water with exit code 0 (the empty OSM layers replaced EMS's)."""
+    osm = write_osm_xml(tmp_path / "empty.osm", (X0, Y0, X0 + 3000, Y0 + 2000))
+    sources = load_sources([tiny_aoi["ems"]], osm, [], CRS)
+    assert sources.osm is not None and not len(sources.osm.buildings)
+    assert sources.layer_sources() == {"buildings": "none", "roads": "ems", "water": "ems"}
+    assert any("holds no roads; roads from the EMS layers" in n for n in sources.warnings)
+    vectors, metrics = fuse_sources(sources, Fusion(), Grid())
+    assert len(vectors.roads) == 1 and len(vectors.water) == 1 and not len(vectors.buildings)
+    assert metrics["building_source"] == "none" and metrics["osm_extent"] == "bounds"
+    assert metrics["fallback"] == metrics["points"] == 5
+
+
+def test_a_footprint_layer_without_tags_is_buildings(tmp_path: Path) -> None:
+    """SpaceNet 8's OSM footprints: GeoJSON without crs member, only ``id`` and ``flooded``."""
+    footprints = [building(X0 + 500 + 30 * i, Y0 + 1500) for i in range(5)]
+    path = tmp_path / "buildings.geojson"
+    path.write_text(json.dumps({"type": "FeatureCollection", "features": [
+        {"type": "Feature", "properties": {"id": f"way/{i}", "flooded": i == 0},
+         "geometry": json.loads(shapely.to_geojson(lonlat(f)))} for i, f in enumerate(footprints)]}))
+    layers = read_osm(path, CRS)
+    assert len(layers.buildings) == 5 and not len(layers.roads) and not len(layers.water)
+    assert list(layers.buildings.columns) == ["geometry"]  # no attribute (``flooded``) kept
+    assert layers.extent_kind == "hull"
+    assert layers.extent is not None and abs(layers.extent.area - 132 * 10) < 1.0
+
+
+def test_tagged_layers_keep_their_classes(tiny_aoi: dict[str, Path]) -> None:
+    """A layer with building tags classifies by them: the river polygon is not a building."""
+    layers = read_osm(tiny_aoi["osm"], CRS)
+    assert len(layers.buildings) == 10 and layers.extent_kind == "hull"
