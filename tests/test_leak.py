@@ -35,16 +35,16 @@ from floodrl.config import Params, params_from_dict
 from floodrl.experiment.prior_channels import attach_prior
 from floodrl.experiment.prior_model import PriorModel, fit_prior_model, tile_features
 from floodrl.geo import build
+from floodrl.geo.fusion import fuse_damage
 from floodrl.geo.pipeline_stages import run_tiles, run_vectors
 from floodrl.geo.scenario import SourceManifest
-from floodrl.geo.fusion import fuse_damage
 from floodrl.geo.sources import find_ems_layers, read_ems_product, read_osm
 from floodrl.geo.synthetic import write_synthetic_scenario
 from floodrl.geo.tiles import read_tile_index, read_tiles
 from floodrl.sim.env import FleetCoverageEnv
 from floodrl.sim.kernels import footprint_crop_range
 from floodrl.tile import INFRA_BUILDING, Tile
-from tests.geo.conftest import X0, Y0, building, lonlat, write_geojson
+from tests.geo.conftest import X0, Y0, building, write_footprints, write_geojson
 
 ROOT = Path(__file__).resolve().parents[1]
 # ../shared/data beside the checkout; FLOODRL_SHARED_DATA points elsewhere (a git worktree).
@@ -224,14 +224,9 @@ def _footprint_centre(i: int) -> tuple[float, float]:
     return X0 + 300 + 40 * (i % 8), Y0 + 300 + 40 * (i // 8)
 
 
-def write_footprints(path: Path, n: int = 80) -> Path:
-    """SpaceNet 8 style OSM footprints: GeoJSON in lon/lat without a ``crs`` member, with only
-    ``id`` and ``flooded`` properties (no ``building`` tag)."""
-    features = [{"type": "Feature", "properties": {"id": f"way/{1000 + i}", "flooded": i % 4 == 0},
-                 "geometry": json.loads(shapely.to_geojson(lonlat(building(*_footprint_centre(i)))))}
-                for i in range(n)]
-    path.write_text(json.dumps({"type": "FeatureCollection", "features": features}))
-    return path
+def village_footprints(path: Path, n: int = 80) -> Path:
+    """SpaceNet 8 style footprints of the fixture village (:func:`_footprint_centre`)."""
+    return write_footprints(path, [building(*_footprint_centre(i)) for i in range(n)])
 
 
 # ---- the cases ----------------------------------------------------------------------------------
@@ -262,7 +257,7 @@ def test_ems_without_osm_has_no_leak_and_no_buildings(tmp_path: Path) -> None:
 
 def test_sn8_style_footprints_have_no_leak(tmp_path: Path) -> None:
     ems = write_ems(tmp_path / "ems_src")
-    osm = write_footprints(tmp_path / "buildings.geojson")
+    osm = village_footprints(tmp_path / "buildings.geojson")
     tiles, metrics = check_no_leak(tmp_path, _params(), ems, osm, None)
     fusion = metrics["fusion"]
     assert fusion["building_source"] == "osm" and fusion["buildings"] == {"osm": 80}
@@ -281,7 +276,7 @@ def test_the_old_fallback_squares_leak(tmp_path: Path, monkeypatch: pytest.Monke
     params = _params()
     ems = write_ems(tmp_path / "ems_src")
     variant = other_damage(ems, tmp_path / "ems_moved", seed=0)
-    for osm in (None, write_footprints(tmp_path / "buildings.geojson")):
+    for osm in (None, village_footprints(tmp_path / "buildings.geojson")):
         name = "osm" if osm else "ems"
         reference, _ = build_tiles(tmp_path / f"a_{name}", params, ems, osm, None)
         other, _ = build_tiles(tmp_path / f"b_{name}", params, variant, osm, None)

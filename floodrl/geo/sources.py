@@ -598,7 +598,8 @@ _BOUNDS = re.compile(r"<bounds\b([^>]*)/?>")
 _BOUND_ATTR = re.compile(r"""\b(minlat|minlon|maxlat|maxlon)\s*=\s*["']([^"']+)["']""")
 
 
-def osm_xml_bounds(path: Path, head_bytes: int = 1 << 16) -> tuple[float, float, float, float] | None:
+def osm_xml_bounds(path: Path, head_bytes: int = 1 << 16
+                   ) -> tuple[float, float, float, float] | None:
     """``(minlon, minlat, maxlon, maxlat)`` of the ``<bounds>`` element of an OSM XML file.
 
     Only the file's head is read (the element comes before the first node in OSM XML 0.6).

@@ -74,6 +74,16 @@ def write_osm_xml(path: Path, bounds: tuple[float, float, float, float],
     return path
 
 
+def write_footprints(path: Path, polygons: list[shapely.Polygon]) -> Path:
+    """SpaceNet 8 style OSM footprints (EPSG:25832 polygons in): GeoJSON in lon/lat without a
+    ``crs`` member, with only ``id`` and ``flooded`` properties (no ``building`` tag)."""
+    features = [{"type": "Feature", "properties": {"id": f"way/{1000 + i}", "flooded": i % 4 == 0},
+                 "geometry": json.loads(shapely.to_geojson(lonlat(polygon)))}
+                for i, polygon in enumerate(polygons)]
+    path.write_text(json.dumps({"type": "FeatureCollection", "features": features}))
+    return path
+
+
 @pytest.fixture(scope="session")
 def tiny_aoi(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """A 3 × 2 km EMS product, an OSM GeoPackage and a DEM covering its western half.

@@ -1,6 +1,5 @@
 """Readers: reprojection, layer discovery in folders and zips, and bad input."""
 
-import json
 import zipfile
 from pathlib import Path
 
@@ -19,7 +18,7 @@ from floodrl.geo.sources import (
     read_vector,
 )
 
-from .conftest import EMS_REAL, X0, Y0, building, lonlat, write_osm_xml
+from .conftest import EMS_REAL, X0, Y0, building, write_footprints, write_osm_xml
 
 CRS = "EPSG:25832"
 
@@ -125,10 +124,7 @@ def test_a_valid_empty_osm_file_keeps_the_ems_roads_and_water(tiny_aoi: dict[str
 def test_a_footprint_layer_without_tags_is_buildings(tmp_path: Path) -> None:
     """SpaceNet 8's OSM footprints: GeoJSON without crs member, only ``id`` and ``flooded``."""
     footprints = [building(X0 + 500 + 30 * i, Y0 + 1500) for i in range(5)]
-    path = tmp_path / "buildings.geojson"
-    path.write_text(json.dumps({"type": "FeatureCollection", "features": [
-        {"type": "Feature", "properties": {"id": f"way/{i}", "flooded": i == 0},
-         "geometry": json.loads(shapely.to_geojson(lonlat(f)))} for i, f in enumerate(footprints)]}))
+    path = write_footprints(tmp_path / "buildings.geojson", footprints)
     layers = read_osm(path, CRS)
     assert len(layers.buildings) == 5 and not len(layers.roads) and not len(layers.water)
     assert list(layers.buildings.columns) == ["geometry"]  # no attribute (``flooded``) kept
