@@ -14,7 +14,9 @@ order). All layers are ``uint8``; the encodings are:
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import TypeVar, overload
 
 import numpy as np
 from numpy.typing import NDArray
@@ -23,6 +25,7 @@ INFRA_BUILDING = 84
 INFRA_ROAD = 168
 INFRA_WATER = 255
 LAYERS = ("dem", "infra", "flood", "damage", "aoi")
+G = TypeVar("G", bound=np.generic)
 
 
 @dataclass(frozen=True)
@@ -90,3 +93,124 @@ class Tile:
             raise ValueError(f"tile {self.tile_id}: layer damage has grades above 3")
         if int(self.flood.max(initial=0)) > 1:
             raise ValueError(f"tile {self.tile_id}: layer flood is not a 0/1 mask")
+
+
+# ---- dihedral variants as views ------------------------------------------------------------------
+VARIANT_NAMES = ("r0", "r90", "r180", "r270", "t", "t90", "t180", "t270")
+
+
+def turn_view(layer: NDArray[G], k: int) -> NDArray[G]:
+    """Variant ``k`` (0-7) of an ``(H, W)`` layer as a *view* (no copy): ``k % 4`` quarter turns
+    counter-clockwise, after a transpose when ``k >= 4``."""
+    return np.rot90(layer.T if k >= 4 else layer, k % 4)
+
+
+@dataclass(frozen=True)
+class TileVariant(Tile):
+    """Dihedral variant ``k`` of ``source`` whose layers are views of the source's (no copy).
+
+    Readers see an ordinary :class:`Tile` (the turned values); the simulator
+    (:class:`floodrl.sim.planes.TilePlanes`) recognises the variant and keeps one copy of the
+    source's planes for all eight variants, applying the turn where it samples them.
+
+    Attributes:
+        source: The tile the layers are views of.
+        k: The variant, 1-7 (see :func:`variant`).
+    """
+
+    source: Tile | None = field(default=None, repr=False, compare=False)
+    k: int = 0
+
+
+def variant(tile: Tile, k: int) -> Tile:
+    """Dihedral variant ``k`` of a square tile (0 = the tile itself, returned as it is); the
+    layers are views of ``tile``'s and ``tile_id`` gets ``~r90`` etc.
+
+    Raises:
+        ValueError: If the tile is not square or ``k`` is not in 0-7.
+    """
+    if not 0 <= k < 8:
+        raise ValueError(f"dihedral: variant {k} is not in 0-7")
+    if k == 0:
+        return tile
+    h, w = tile.shape
+    if h != w:
+        raise ValueError(f"tile {tile.tile_id}: dihedral variants need a square tile, got {h}×{w}")
+    return TileVariant(
+        tile_id=f"{tile.tile_id}~{VARIANT_NAMES[k]}",
+        dem=turn_view(tile.dem, k), infra=turn_view(tile.infra, k),
+        flood=turn_view(tile.flood, k), damage=turn_view(tile.damage, k),
+        aoi=turn_view(tile.aoi, k), resolution_m=tile.resolution_m, origin_xy=tile.origin_xy,
+        dem_m=None if tile.dem_m is None else turn_view(tile.dem_m, k),
+        prior=None if tile.prior is None else turn_view(tile.prior, k),
+        source=tile, k=k,
+    )
+
+
+def source_of(tile: Tile) -> tuple[Tile, int]:
+    """``(source, k)``: the tile whose layers ``tile``'s are a view of and the variant, or
+    ``(tile, 0)`` for a plain tile (or a variant whose layers were replaced since)."""
+    if not isinstance(tile, TileVariant) or tile.source is None or not 0 < tile.k < 8:
+        return tile, 0
+    src = tile.source
+    pairs = [(getattr(tile, name), getattr(src, name)) for name in (*LAYERS, "prior")]
+    for mine, theirs in pairs:
+        if (mine is None) != (theirs is None) or (
+                mine is not None and not np.may_share_memory(mine, theirs)):
+            return tile, 0
+    return src, tile.k
+
+
+class TileSet(Sequence[Tile]):
+    """Entries ``(source, k)`` over stored tiles: entry ``i`` is variant ``k`` of
+    ``sources[source]`` (:func:`variant`), built when read.
+
+    The simulator (:class:`floodrl.sim.env.FleetSimulator`) draws entries uniformly and keeps
+    the planes of the stored tiles once, whatever the entries repeat; with ``cache`` it keeps
+    only that many (at least one per env), read from ``sources`` when an env draws one, so
+    ``sources`` may be a lazily read store (:class:`floodrl.geo.tiles.LazyTiles`).
+
+    Args:
+        sources: The stored tiles, one shape and resolution.
+        entries: ``(M, 2)`` int ``(source index, variant 0-7)``.
+        cache: Stored tiles the simulator keeps at once, or None for all of them.
+        ids: Optional ``tile_id`` of every source (so ids are known without reading a tile).
+
+    Raises:
+        ValueError: On an entry outside ``sources`` or a variant outside 0-7.
+    """
+
+    def __init__(self, sources: Sequence[Tile], entries: NDArray[np.integer] | Sequence[
+                 tuple[int, int]], cache: int | None = None,
+                 ids: Sequence[str] | None = None) -> None:
+        self.sources = sources
+        self.entries = np.asarray(entries, np.int64).reshape(-1, 2)
+        if self.entries.size and (self.entries[:, 0].min() < 0
+                                  or self.entries[:, 0].max() >= len(sources)
+                                  or self.entries[:, 1].min() < 0
+                                  or self.entries[:, 1].max() > 7):
+            raise ValueError("TileSet: an entry names no stored tile or no variant 0-7")
+        self.cache = cache
+        self.ids = None if ids is None else list(ids)
+
+    def __len__(self) -> int:
+        return int(self.entries.shape[0])
+
+    @overload
+    def __getitem__(self, index: int) -> Tile: ...
+
+    @overload
+    def __getitem__(self, index: slice) -> list[Tile]: ...
+
+    def __getitem__(self, index: int | slice) -> Tile | list[Tile]:
+        if isinstance(index, slice):
+            return [self[i] for i in range(*index.indices(len(self)))]
+        source, k = self.entries[index]
+        return variant(self.sources[int(source)], int(k))
+
+    def tile_id(self, index: int) -> str:
+        """``tile_id`` of entry ``index`` (without reading the tile when ``ids`` were given)."""
+        source, k = (int(v) for v in self.entries[index])
+        if self.ids is None:
+            return self[index].tile_id
+        return self.ids[source] + (f"~{VARIANT_NAMES[k]}" if k else "")

@@ -74,7 +74,7 @@ def _rollout(poses0: NDArray[np.float64], schedule: NDArray[np.int64], h_px: int
     crash = np.zeros(1, np.int64)
     actions = np.ones((1, n_dr), np.int64)
     fleet = kernels.FleetArrays(poses, cov3, env_tile, tgt3, t_phys, traj, sep_stats, gains,
-                                crash)
+                                crash, np.zeros(1, np.int64))
     g0 = np.zeros(4, np.int64)
     for d in range(n_dr):
         kernels.stamp_footprint(cov3[0], tgt3[0], poses0[d, 0], poses0[d, 1], poses0[d, 2],

@@ -64,32 +64,29 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
-from scipy import ndimage
 
 from floodrl.config import Fleet, Observation, Reward, Sensor, Spawn
 from floodrl.sim import kernels
 from floodrl.sim.motion import Physics
+from floodrl.sim.planes import (  # noqa: F401  (FLOOD_VALUE, GRADE_VALUES, the layers: here too)
+    FLOOD_VALUE,
+    GRADE_VALUES,
+    TilePlanes,
+    context_layer,
+    flood_damage_layer,
+    shared_planes,
+)
 from floodrl.sim.render import render_episode
 from floodrl.sim.shield import SafetyShield
 from floodrl.sim.spawn import check_spawn_feasible, check_spawn_mode, spawn_poses
-from floodrl.tile import LAYERS, Tile
+from floodrl.tile import LAYERS, Tile, TileSet, source_of
 
-FLOOD_VALUE = 85
-GRADE_VALUES = (0, 128, 192, 255)
 CRASH_CAUSES = {kernels.CRASH_NONE: "", kernels.CRASH_BORDER: "border",
                 kernels.CRASH_SEPARATION: "separation"}
 CHANNELS = ("dem", "infra", "flood_damage", "coverage")
 # Defaults of the paper (the dataclasses are frozen, so sharing one instance is safe).
 DEFAULT_FLEET, DEFAULT_SENSOR, DEFAULT_OBSERVATION = Fleet(), Sensor(), Observation()
 DEFAULT_REWARD, DEFAULT_SPAWN = Reward(), Spawn()
-
-
-def flood_damage_layer(flood: NDArray[np.uint8], damage: NDArray[np.uint8]) -> NDArray[np.uint8]:
-    """Combine flood and damage into the flood/damage channel: flood 85, grades 128/192/255."""
-    lut = np.asarray(GRADE_VALUES, dtype=np.uint8)
-    out = lut[np.minimum(damage, 3)]
-    out[(flood > 0) & (damage == 0)] = FLOOD_VALUE
-    return out
 
 
 def layer_window_m(sensor: Sensor, observation: Observation) -> float:
@@ -99,26 +96,38 @@ def layer_window_m(sensor: Sensor, observation: Observation) -> float:
     return float(sensor.footprint_m if window is None else window)
 
 
-def context_layer(prior: NDArray[np.floating], step_m: float, res: float) -> NDArray[np.uint8]:
-    """A uint8 prior plane of one tile: ``255·sqrt(p̄)``, ``p̄`` the prior averaged over a
-    box of one crop pixel (``step_m`` metres), so nearest-neighbour sampling at that step
-    does not alias away small buildings.
+def stored_tiles(tiles: Sequence[Tile]) -> tuple[Sequence[Tile], NDArray[np.int64],
+                                                NDArray[np.int64]]:
+    """``(sources, entry_source, entry_k)``: the distinct stored tiles behind ``tiles`` (a
+    repeated tile once, a :class:`~floodrl.tile.TileVariant` as its source) and, per entry,
+    its source index and dihedral variant; a :class:`~floodrl.tile.TileSet` gives its own.
 
-    Args:
-        prior: ``(H, W)`` probabilities in [0, 1].
-        step_m: Metres per crop pixel.
-        res: Metres per grid cell.
+    Raises:
+        ValueError: On an entry that is not a :class:`~floodrl.tile.Tile`.
     """
-    size = max(1, int(round(step_m / res)))
-    mean = ndimage.uniform_filter(np.asarray(prior, np.float32), size=size, mode="nearest")
-    return np.round(255.0 * np.sqrt(np.clip(mean, 0.0, 1.0))).astype(np.uint8)
+    if isinstance(tiles, TileSet):
+        return tiles.sources, tiles.entries[:, 0].copy(), tiles.entries[:, 1].copy()
+    index: dict[int, int] = {}
+    sources: list[Tile] = []
+    pairs = np.empty((len(tiles), 2), np.int64)
+    for i, tile in enumerate(tiles):
+        if not isinstance(tile, Tile):
+            raise ValueError(f"tiles: expected floodrl.tile.Tile, got {type(tile).__name__}")
+        src, k = source_of(tile)
+        if id(src) not in index:
+            index[id(src)] = len(sources)
+            sources.append(src)
+        pairs[i] = (index[id(src)], k)
+    return sources, pairs[:, 0].copy(), pairs[:, 1].copy()
 
 
 def _check_tiles(tiles: Sequence[Tile], sensor: Sensor) -> None:
+    """Validate stored tiles (every one for a list; the first of a lazily read set, whose
+    others are checked by its reader)."""
     if len(tiles) == 0:
         raise ValueError("tiles: need at least one tile")
     first = tiles[0]
-    for tile in tiles:
+    for tile in (tiles if isinstance(tiles, list) else [first]):
         if not isinstance(tile, Tile):
             raise ValueError(f"tiles: expected floodrl.tile.Tile, got {type(tile).__name__}")
         for name in LAYERS:
@@ -168,10 +177,13 @@ class FleetSimulator:
                  observation: Observation, reward: Reward, spawn: Spawn,
                  spawn_mode: str) -> None:
         check_spawn_mode(spawn_mode)
-        _check_tiles(tiles, sensor)
+        if len(tiles) == 0:
+            raise ValueError("tiles: need at least one tile")
+        sources, self.entry_source, self.entry_k = stored_tiles(tiles)
+        _check_tiles(sources, sensor)
         if n_envs < 1:
             raise ValueError(f"n_envs={n_envs}: must be >= 1")
-        self.tiles = list(tiles)
+        self.tiles: Sequence[Tile] = tiles if isinstance(tiles, TileSet) else list(tiles)
         self.fleet, self.sensor, self.observation = fleet, sensor, observation
         self.reward, self.spawn, self.spawn_mode = reward, spawn, spawn_mode
         self.n_envs = n_envs
@@ -189,36 +201,27 @@ class FleetSimulator:
         self.physics = Physics.of(fleet, sensor)
         self.n_dec = self.physics.n_decisions
 
-        n_t, n, h, w = len(self.tiles), self.n_drones, self.h_px, self.w_px
-        self.layers = np.empty((n_t, h, w, 4), np.uint8)
-        self.targets = np.empty((n_t, h, w), np.uint8)
-        self.n_target = np.empty(n_t, np.int64)
-        self.n_flood = np.empty(n_t, np.int64)
-        for t, tile in enumerate(self.tiles):
-            self.layers[t, :, :, 0] = tile.dem
-            self.layers[t, :, :, 1] = tile.infra
-            self.layers[t, :, :, 2] = flood_damage_layer(tile.flood, tile.damage)
-            self.layers[t, :, :, 3] = np.where(tile.flood > 0, FLOOD_VALUE, 0)
-            self.targets[t] = kernels.target_codes(tile.flood, tile.damage,
-                                                   reward.target_min_grade)
-            self.n_target[t] = int((tile.damage >= reward.target_min_grade).sum())
-            self.n_flood[t] = int((tile.flood > 0).sum())
-        self.context = kernels.NO_CONTEXT
-        if self.context_step_m > 0.0:
-            self.context = np.empty((n_t, 2, h, w), np.uint8)
-            for t, tile in enumerate(self.tiles):
-                if tile.prior is None or tile.prior.shape != (h, w):
-                    raise ValueError(
-                        f"tile {tile.tile_id}: observation.context_window_m needs the tile's "
-                        f"damage prior (Tile.prior, {h}×{w}); attach one with "
-                        "floodrl.experiment.prior_channels.attach_prior")
-                self.context[t, 0] = context_layer(tile.prior, self.layer_step_m, self.res)
-                self.context[t, 1] = context_layer(tile.prior, self.context_step_m, self.res)
+        n, h, w = self.n_drones, self.h_px, self.w_px
+        if any(k and h != w for k in self.entry_k):
+            raise ValueError(f"tiles: dihedral variants need square tiles, got {h}×{w}")
+        # One copy of each stored tile's planes, shared with other simulators of these tiles.
+        n_slots = None
+        if isinstance(tiles, TileSet) and tiles.cache is not None:
+            n_slots = max(tiles.cache, n_envs)
+        self.planes: TilePlanes = shared_planes(sources, n_slots, reward.target_min_grade,
+                                                self.layer_step_m, self.context_step_m,
+                                                self.res)
+        self.layers, self.targets = self.planes.layers, self.planes.targets
+        self.context = self.planes.context
 
         e = n_envs
         self.poses = np.zeros((e, n, 3), np.float64)
         self.cov = np.zeros((e, h, w), np.uint8)
-        self.env_tile = np.zeros(e, np.int64)
+        self.env_tile = np.zeros(e, np.int64)  # entry of ``tiles``
+        self.env_slot = np.full(e, -1, np.int64)  # its planes' slot (-1 before the first reset)
+        self.env_k = np.zeros(e, np.int64)  # its dihedral variant of the stored tile
+        self.env_n_target = np.zeros(e, np.int64)
+        self.env_n_flood = np.zeros(e, np.int64)
         self.t_phys = np.zeros(e, np.int64)
         self.decision = np.zeros(e, np.int64)
         self.traj = np.zeros((e, self.physics.n_phys + 1, n, 3), np.float32)
@@ -232,9 +235,9 @@ class FleetSimulator:
         self.flood_curve = np.zeros((e, self.n_dec + 1), np.float32)
         self.all_envs = np.arange(e, dtype=np.int64)
         # The kernels' views of the arrays above (the same objects, updated in place).
-        self.arrays = kernels.FleetArrays(self.poses, self.cov, self.env_tile, self.targets,
+        self.arrays = kernels.FleetArrays(self.poses, self.cov, self.env_slot, self.targets,
                                           self.t_phys, self.traj, self.sep_stats, self.gains,
-                                          self.crash)
+                                          self.crash, self.env_k)
         self.crops = kernels.CropSpec(self.layers, self.context, self.layer_step_m,
                                       self.cov_step_m, self.context_step_m, self.physics.half_m,
                                       self.res)
@@ -290,6 +293,13 @@ class FleetSimulator:
         else:
             start = self._check_poses(poses)
         self.env_tile[e] = tile
+        if self.env_slot[e] >= 0:
+            self.planes.release(int(self.env_slot[e]))
+        slot = self.planes.acquire(int(self.entry_source[tile]))
+        self.env_slot[e] = slot
+        self.env_k[e] = self.entry_k[tile]
+        self.env_n_target[e] = self.planes.n_target[slot]
+        self.env_n_flood[e] = self.planes.n_flood[slot]
         self.poses[e] = start
         self.poses[e, :, 2] = (start[:, 2] + math.pi) % (2 * math.pi) - math.pi
         self.cov[e] = 0
@@ -303,8 +313,8 @@ class FleetSimulator:
         self.crash[e] = kernels.CRASH_NONE
         self.last_crash[e] = kernels.CRASH_NONE
         gains = np.zeros(4, np.int64)
-        kernels.stamp_fleet(self.cov[e], self.targets[tile], self.poses[e], self.physics.half_m,
-                            self.res, gains)
+        kernels.stamp_fleet(self.cov[e], self.targets[slot], self.poses[e], self.physics.half_m,
+                            self.res, gains, int(self.env_k[e]))
         self.counts[e] += gains
         if self.n_drones > 1:
             diff = self.poses[e, :, None, :2] - self.poses[e, None, :, :2]
@@ -331,12 +341,11 @@ class FleetSimulator:
 
     def _record_curves(self, envs: NDArray[np.int64]) -> None:
         dec = self.decision[envs]
-        tiles = self.env_tile[envs]
         counts = self.counts[envs]
         self.cov_curve[envs, dec] = counts[:, 0] / float(self.h_px * self.w_px)
         with np.errstate(invalid="ignore", divide="ignore"):
-            n_t = self.n_target[tiles].astype(np.float64)
-            n_f = self.n_flood[tiles].astype(np.float64)
+            n_t = self.env_n_target[envs].astype(np.float64)
+            n_f = self.env_n_flood[envs].astype(np.float64)
             self.disc_curve[envs, dec] = np.where(n_t > 0, (counts[:, 2] + counts[:, 3]) / n_t,
                                                   np.nan)
             self.flood_curve[envs, dec] = np.where(n_f > 0, counts[:, 1] / n_f, np.nan)
@@ -384,7 +393,8 @@ class FleetSimulator:
                    vector: NDArray[np.float32]) -> None:
         """Write the observations of ``envs`` into ``image`` ``(M, C·N, P, P)`` and ``vector``
         ``(M, 4N)``."""
-        kernels.render_batch(self.poses, envs, self.cov, self.env_tile, self.crops, image)
+        kernels.render_batch(self.poses, envs, self.cov, self.env_slot, self.env_k, self.crops,
+                             image)
         self.fill_vector(envs, vector)
 
     def fill_vector(self, envs: NDArray[np.int64], vector: NDArray[np.float32]) -> None:
@@ -430,7 +440,7 @@ class FleetSimulator:
         tile = int(self.env_tile[e])
         code = int(self.last_crash[e])
         crashed = code != kernels.CRASH_NONE
-        n_t, n_f = int(self.n_target[tile]), int(self.n_flood[tile])
+        n_t, n_f = int(self.env_n_target[e]), int(self.env_n_flood[e])
         c = self.counts[e]
         dt = self.physics.dt
         elapsed = float(self.t_phys[e]) * dt

@@ -15,6 +15,12 @@ Conventions (shared by the whole ``floodrl.sim`` package):
   right (clockwise). The paper writes "Left (−15°/s)" with a clockwise-positive yaw rate; the
   turn *direction* is the same.
 * Poses are ``float64`` ``(x_m, y_m, θ_rad)``.
+* Dihedral variants (:func:`floodrl.tile.variant`): an env may play variant ``k`` (0-7) of a
+  stored square tile without a turned copy. Everything in the variant's frame (poses, physics,
+  coverage grid, crop geometry) is computed as for a materialised variant; only the reads of
+  the stored planes (target codes, layers, context) go through :func:`dihedral_map`, the
+  integer map of a variant cell ``(r, c)`` to the stored cell, so the results are the same bit
+  for bit.
 
 Kernels take arrays, scalars and named tuples of them (:class:`FleetArrays`, :class:`CropSpec`,
 :class:`~floodrl.sim.motion.Physics`), so that Numba compiles each one once (``cache=True``).
@@ -43,6 +49,37 @@ TARGET_DESTROYED = 4
 # Values written into the coverage grid and the coverage channel.
 COVERED = 255
 NO_CONTEXT = np.zeros((1, 2, 1, 1), np.uint8)  # the context argument when there is none
+
+
+Map = tuple[int, int, int, int, int, int]
+
+
+@njit(cache=True)
+def dihedral_map(k: int, n1: int) -> tuple[int, int, int, int, int, int]:
+    """Cell ``(r, c)`` of variant ``k`` of a square ``(n1 + 1)²`` grid is stored cell
+    ``(a0 + ar·r + ac·c, b0 + br·r + bc·c)``; returns ``(a0, ar, ac, b0, br, bc)``.
+
+    Variant ``k`` is ``np.rot90(B.T if k >= 4 else B, k % 4)`` of the stored grid ``B``
+    (:func:`floodrl.tile.turn_view`).
+    """
+    if k == 1:
+        return 0, 0, 1, n1, -1, 0
+    if k == 2:
+        return n1, -1, 0, n1, 0, -1
+    if k == 3:
+        return n1, 0, -1, 0, 1, 0
+    if k == 4:
+        return 0, 0, 1, 0, 1, 0
+    if k == 5:
+        return n1, -1, 0, 0, 0, 1
+    if k == 6:
+        return n1, 0, -1, n1, -1, 0
+    if k == 7:
+        return 0, 1, 0, n1, 0, -1
+    return 0, 1, 0, 0, 0, 1
+
+
+IDENTITY: Map = (0, 1, 0, 0, 0, 1)
 
 
 @njit(cache=True)
@@ -90,7 +127,8 @@ def _row_range(x: float, y: float, c: float, s: float, half_m: float, res: float
 
 @njit(cache=True)
 def _stamp_span(cov: NDArray[np.uint8], tgt: NDArray[np.uint8], row: int, c0: int, c1: int,
-                gains: NDArray[np.int64]) -> None:
+                gains: NDArray[np.int64], m: Map) -> None:
+    a0, ar, ac, b0, br, bc = m
     new = 0
     n_flood = 0
     n_dam = 0
@@ -99,7 +137,7 @@ def _stamp_span(cov: NDArray[np.uint8], tgt: NDArray[np.uint8], row: int, c0: in
         if cov[row, col] == 0:
             cov[row, col] = COVERED
             new += 1
-            t = tgt[row, col]
+            t = tgt[a0 + ar * row + ac * col, b0 + br * row + bc * col]
             if t != 0:
                 n_flood += t & 1
                 n_dam += (t >> 1) & 1
@@ -114,7 +152,7 @@ def _stamp_span(cov: NDArray[np.uint8], tgt: NDArray[np.uint8], row: int, c0: in
 def stamp_footprint(cov: NDArray[np.uint8], tgt: NDArray[np.uint8], x: float, y: float,
                     heading: float, half_m: float, res: float, gains: NDArray[np.int64],
                     prev_x: float = math.nan, prev_y: float = math.nan,
-                    prev_heading: float = math.nan) -> None:
+                    prev_heading: float = math.nan, k: int = 0) -> None:
     """Mark the cells under one square footprint as covered and count what is new.
 
     A cell is under the footprint when its centre lies inside the square of half-side ``half_m``
@@ -126,7 +164,8 @@ def stamp_footprint(cov: NDArray[np.uint8], tgt: NDArray[np.uint8], x: float, y:
 
     Args:
         cov: ``(H, W)`` uint8 coverage grid, 0 or ``COVERED``; updated in place.
-        tgt: ``(H, W)`` uint8 target codes (bits ``TARGET_*``).
+        tgt: ``(H, W)`` uint8 target codes (bits ``TARGET_*``) of the stored tile; ``cov`` is
+            in the frame of its variant ``k``.
         x: Footprint centre east, metres.
         y: Footprint centre north, metres.
         heading: Radians counter-clockwise from east.
@@ -137,8 +176,10 @@ def stamp_footprint(cov: NDArray[np.uint8], tgt: NDArray[np.uint8], x: float, y:
         prev_x: The previous footprint's centre east, or NaN for none.
         prev_y: The previous footprint's centre north.
         prev_heading: The previous footprint's heading.
+        k: Dihedral variant of ``tgt`` that ``cov`` and the poses are in (0 = ``tgt`` as is).
     """
     h_px, w_px = cov.shape
+    m = dihedral_map(k, tgt.shape[0] - 1)
     map_h = h_px * res
     c = math.cos(heading)
     s = math.sin(heading)
@@ -161,20 +202,22 @@ def stamp_footprint(cov: NDArray[np.uint8], tgt: NDArray[np.uint8], x: float, y:
         if has_prev and pr0 <= row <= pr1:
             p0, p1 = _row_interval(row, prev_x, prev_y, pc, ps, half_m, res, map_h, w_px)
         if p0 > p1 or p1 < c0 or p0 > c1:
-            _stamp_span(cov, tgt, row, c0, c1, gains)
+            _stamp_span(cov, tgt, row, c0, c1, gains, m)
         else:
             if c0 < p0:
-                _stamp_span(cov, tgt, row, c0, p0 - 1, gains)
+                _stamp_span(cov, tgt, row, c0, p0 - 1, gains, m)
             if c1 > p1:
-                _stamp_span(cov, tgt, row, p1 + 1, c1, gains)
+                _stamp_span(cov, tgt, row, p1 + 1, c1, gains, m)
 
 
 @njit(cache=True)
 def stamp_fleet(cov: NDArray[np.uint8], tgt: NDArray[np.uint8], poses: NDArray[np.float64],
-                half_m: float, res: float, gains: NDArray[np.int64]) -> None:
-    """Stamp the footprints of all drones of one env (``poses`` ``(N, 3)``) into ``cov``."""
+                half_m: float, res: float, gains: NDArray[np.int64], k: int = 0) -> None:
+    """Stamp the footprints of all drones of one env (``poses`` ``(N, 3)``) into ``cov``
+    (``tgt`` read as its variant ``k``, see :func:`stamp_footprint`)."""
     for d in range(poses.shape[0]):
-        stamp_footprint(cov, tgt, poses[d, 0], poses[d, 1], poses[d, 2], half_m, res, gains)
+        stamp_footprint(cov, tgt, poses[d, 0], poses[d, 1], poses[d, 2], half_m, res, gains,
+                        k=k)
 
 
 class FleetArrays(NamedTuple):
@@ -183,8 +226,8 @@ class FleetArrays(NamedTuple):
     Attributes:
         poses: ``(E, N, 3)`` float64 poses, updated in place.
         cov: ``(E, H, W)`` uint8 coverage grids, updated in place.
-        env_tile: ``(E,)`` int64 index of each env's tile in ``targets``.
-        targets: ``(T, H, W)`` uint8 target codes per tile (:func:`target_codes`).
+        env_tile: ``(E,)`` int64 index of each env's stored tile in ``targets``.
+        targets: ``(T, H, W)`` uint8 target codes per stored tile (:func:`target_codes`).
         t_phys: ``(E,)`` int64 physics steps done so far in each episode, updated in place.
         traj: ``(E, n_phys + 1, N, 3)`` float32 trajectories, row ``t`` written at physics
             step ``t``.
@@ -192,6 +235,8 @@ class FleetArrays(NamedTuple):
         gains: ``(E, 4)`` int64, set by each step to the decision's newly covered / flood /
             damaged / destroyed cells.
         crash: ``(E,)`` int64, set by each step to ``CRASH_*``.
+        env_k: ``(E,)`` int64 dihedral variant of its stored tile each env plays (0 = as stored;
+            :func:`dihedral_map`).
     """
 
     poses: NDArray[np.float64]
@@ -203,6 +248,7 @@ class FleetArrays(NamedTuple):
     sep_stats: NDArray[np.float64]
     gains: NDArray[np.int64]
     crash: NDArray[np.int64]
+    env_k: NDArray[np.int64]
 
 
 class CropSpec(NamedTuple):
@@ -248,6 +294,7 @@ def _step_env(e: int, fa: FleetArrays, actions: NDArray[np.int64], physics: Phys
     gains[e, :] = 0
     crash[e] = CRASH_NONE
     tile = fa.env_tile[e]
+    k = fa.env_k[e]
     for _ in range(physics.action_repeat):
         if t_phys[e] >= physics.n_phys:
             break
@@ -260,7 +307,7 @@ def _step_env(e: int, fa: FleetArrays, actions: NDArray[np.int64], physics: Phys
             poses[e, d, 1] = ny
             poses[e, d, 2] = th
             stamp_footprint(cov[e], fa.targets[tile], nx, ny, th, half_m, res, gains[e],
-                            ox, oy, oth)
+                            ox, oy, oth, k)
         t_phys[e] += 1
         t = t_phys[e]
         for d in range(n_dr):
@@ -387,8 +434,9 @@ def _crop_row(frame: tuple[float, float, float, float, float, float], i: int, h_
 @njit(cache=True)
 def _crop_layers(lay: NDArray[np.uint8], frame: tuple[float, float, float, float, float, float],
                  o0: NDArray[np.uint8], o1: NDArray[np.uint8], o2: NDArray[np.uint8],
-                 lo: int, hi: int) -> None:
+                 lo: int, hi: int, m: Map) -> None:
     drj, dcj = frame[4], frame[5]
+    a0, ar, ac, b0, br, bc = m
     h_px, w_px = lay.shape[0], lay.shape[1]
     p = o0.shape[0]
     for i in range(p):
@@ -402,9 +450,11 @@ def _crop_layers(lay: NDArray[np.uint8], frame: tuple[float, float, float, float
         for j in range(j0, j1 + 1):
             r = int(ri + j * drj)
             cc = int(ci + j * dcj)
-            o0[i, j] = lay[r, cc, 0]
-            o1[i, j] = lay[r, cc, 1]
-            o2[i, j] = lay[r, cc, 2] if k0 <= j <= k1 else lay[r, cc, 3]
+            sr = a0 + ar * r + ac * cc
+            sc = b0 + br * r + bc * cc
+            o0[i, j] = lay[sr, sc, 0]
+            o1[i, j] = lay[sr, sc, 1]
+            o2[i, j] = lay[sr, sc, 2] if k0 <= j <= k1 else lay[sr, sc, 3]
         for j in range(j1 + 1, p):
             o0[i, j] = 0
             o1[i, j] = 0
@@ -414,9 +464,11 @@ def _crop_layers(lay: NDArray[np.uint8], frame: tuple[float, float, float, float
 @njit(cache=True)
 def _crop_plane(grid: NDArray[np.uint8],
                 frame: tuple[float, float, float, float, float, float],
-                o: NDArray[np.uint8], fill: int) -> None:
-    """Nearest-neighbour crop of one ``(H, W)`` plane; ``fill`` outside the map."""
+                o: NDArray[np.uint8], fill: int, m: Map) -> None:
+    """Nearest-neighbour crop of one ``(H, W)`` plane read through the cell map ``m``
+    (:func:`dihedral_map`); ``fill`` outside the map."""
     drj, dcj = frame[4], frame[5]
+    a0, ar, ac, b0, br, bc = m
     h_px, w_px = grid.shape
     p = o.shape[0]
     for i in range(p):
@@ -424,14 +476,17 @@ def _crop_plane(grid: NDArray[np.uint8],
         for j in range(j0):
             o[i, j] = fill
         for j in range(j0, j1 + 1):
-            o[i, j] = grid[int(ri + j * drj), int(ci + j * dcj)]
+            r = int(ri + j * drj)
+            cc = int(ci + j * dcj)
+            o[i, j] = grid[a0 + ar * r + ac * cc, b0 + br * r + bc * cc]
         for j in range(j1 + 1, p):
             o[i, j] = fill
 
 
 @njit(cache=True)
 def _render_env(e: int, m: int, poses: NDArray[np.float64], cov: NDArray[np.uint8],
-                env_tile: NDArray[np.int64], crops: CropSpec, out: NDArray[np.uint8]) -> None:
+                env_tile: NDArray[np.int64], env_k: NDArray[np.int64], crops: CropSpec,
+                out: NDArray[np.uint8]) -> None:
     """Render env ``e`` into ``out[m]`` (see :func:`render_batch`)."""
     res = crops.res
     layer_step_m = crops.layer_step_m
@@ -441,6 +496,7 @@ def _render_env(e: int, m: int, poses: NDArray[np.float64], cov: NDArray[np.uint
     per = out.shape[1] // poses.shape[1]
     lo, hi = footprint_crop_range(p, layer_step_m, crops.half_m)
     lay = crops.layers[env_tile[e]]
+    turn = dihedral_map(env_k[e], lay.shape[0] - 1)
     grid = cov[e]
     for d in range(poses.shape[1]):
         x = poses[e, d, 0]
@@ -449,22 +505,22 @@ def _render_env(e: int, m: int, poses: NDArray[np.float64], cov: NDArray[np.uint
         s = math.sin(poses[e, d, 2])
         k = per * d
         frame = _crop_frame(x, y, c, s, layer_step_m, res, map_h, p)
-        _crop_layers(lay, frame, out[m, k], out[m, k + 1], out[m, k + 2], lo, hi)
+        _crop_layers(lay, frame, out[m, k], out[m, k + 1], out[m, k + 2], lo, hi, turn)
         frame = _crop_frame(x, y, c, s, crops.cov_step_m, res, map_h, p)
-        _crop_plane(grid, frame, out[m, k + 3], COVERED)
+        _crop_plane(grid, frame, out[m, k + 3], COVERED, IDENTITY)
         if context_step_m > 0.0:
             planes = crops.context[env_tile[e]]
             frame = _crop_frame(x, y, c, s, layer_step_m, res, map_h, p)
-            _crop_plane(planes[0], frame, out[m, k + 4], 0)
+            _crop_plane(planes[0], frame, out[m, k + 4], 0, turn)
             frame = _crop_frame(x, y, c, s, context_step_m, res, map_h, p)
-            _crop_plane(planes[1], frame, out[m, k + 5], 0)
-            _crop_plane(grid, frame, out[m, k + 6], COVERED)
+            _crop_plane(planes[1], frame, out[m, k + 5], 0, turn)
+            _crop_plane(grid, frame, out[m, k + 6], COVERED, IDENTITY)
 
 
 @njit(cache=True)
 def render_batch(poses: NDArray[np.float64], env_idx: NDArray[np.int64],
-                 cov: NDArray[np.uint8], env_tile: NDArray[np.int64], crops: CropSpec,
-                 out: NDArray[np.uint8]) -> None:
+                 cov: NDArray[np.uint8], env_tile: NDArray[np.int64], env_k: NDArray[np.int64],
+                 crops: CropSpec, out: NDArray[np.uint8]) -> None:
     """Render the egocentric image observation of the envs ``env_idx``.
 
     Per drone ``d`` four channels ``C·d + 0..3``: DEM, infrastructure, flood/damage (from
@@ -484,12 +540,14 @@ def render_batch(poses: NDArray[np.float64], env_idx: NDArray[np.int64],
         poses: ``(E, N, 3)`` float64 poses.
         env_idx: ``(M,)`` int64 envs to render.
         cov: ``(E, H, W)`` uint8 coverage grids.
-        env_tile: ``(E,)`` tile index of each env.
+        env_tile: ``(E,)`` stored-tile index of each env.
+        env_k: ``(E,)`` dihedral variant of its stored tile each env plays
+            (:func:`dihedral_map`; the coverage grid is in the variant's frame).
         crops: Layers, context planes, crop steps, footprint and cell size.
         out: ``(M, C·N, P, P)`` uint8, written.
     """
     for m in range(env_idx.shape[0]):
-        _render_env(env_idx[m], m, poses, cov, env_tile, crops, out)
+        _render_env(env_idx[m], m, poses, cov, env_tile, env_k, crops, out)
 
 
 @njit(cache=True)
@@ -502,7 +560,7 @@ def step_render_batch(fa: FleetArrays, actions: NDArray[np.int64], physics: Phys
     """
     for e in range(fa.poses.shape[0]):
         _step_env(e, fa, actions, physics, res)
-        _render_env(e, e, fa.poses, fa.cov, fa.env_tile, crops, out)
+        _render_env(e, e, fa.poses, fa.cov, fa.env_tile, fa.env_k, crops, out)
 
 
 def target_codes(flood: NDArray[np.uint8], damage: NDArray[np.uint8],

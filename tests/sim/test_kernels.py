@@ -77,7 +77,7 @@ def test_render_nearest_sampling() -> None:
     poses = np.array([[[200.0, 200.0, math.pi / 2]]])
     out = np.zeros((1, 4, 16, 16), np.uint8)
     kernels.render_batch(poses, np.array([0], np.int64), cov, np.zeros(1, np.int64),
-                         _crops(layers, 16.0), out)
+                         np.zeros(1, np.int64), _crops(layers, 16.0), out)
     # Row 0 of the crop is 15 m ahead: grid row (400 - 215) / 2 = 92; column 0 is 15 m left.
     np.testing.assert_array_equal(out[0, 0], layers[0, 92:108, 92:108, 0])
     np.testing.assert_array_equal(out[0, 1], layers[0, 92:108, 92:108, 1])
@@ -94,7 +94,7 @@ def test_wide_layer_window_shows_damage_only_inside_the_footprint() -> None:
     poses = np.array([[[200.0, 200.0, 0.7]]])
     out = np.zeros((1, 4, 32, 32), np.uint8)
     kernels.render_batch(poses, np.array([0], np.int64), cov, np.zeros(1, np.int64),
-                         _crops(layers, 16.0), out)
+                         np.zeros(1, np.int64), _crops(layers, 16.0), out)
     assert kernels.footprint_crop_range(32, 2.0, 16.0) == (8, 23)
     inner = np.zeros((32, 32), bool)
     inner[8:24, 8:24] = True
