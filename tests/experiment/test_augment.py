@@ -121,7 +121,7 @@ def test_repeats_and_simulators_share_one_copy_of_a_tile() -> None:
                          observation=params.observation, reward=params.reward,
                          spawn=params.spawn)
     assert b.sim.planes.n_slots == 2
-    c = FleetCoverageEnv(entries[::-1], fleet=params.fleet, sensor=params.sensor,
+    c = FleetCoverageEnv(entries[8:16] + entries[:8], fleet=params.fleet, sensor=params.sensor,
                          observation=params.observation, reward=params.reward,
                          spawn=params.spawn)
     assert c.sim.planes is not b.sim.planes  # another order of stored tiles
