@@ -148,7 +148,7 @@ def test_a_tile_set_with_a_small_cache_flies_as_the_full_list() -> None:
     assert env_a.sim.planes.n_slots == 2
     _same(env_a.reset(), env_b.reset())
     rng = np.random.default_rng(0)
-    for _ in range(200):
+    for _ in range(600):
         actions = rng.integers(0, 3, (2, env_a.sim.n_drones))
         _same(env_a.step(actions), env_b.step(actions))
     assert env_a.sim.planes.loads > 3  # tiles were evicted and read again
