@@ -133,7 +133,7 @@ class PriorMaps:
         """
         tile = self.tile_of(env_index)
         if tile.prior is not None:
-            return np.asarray(tile.prior, np.float32)
+            return np.ascontiguousarray(tile.prior, np.float32)  # a variant's is a view
         static = static_layers(tile)
         if static.tile_id not in self._cache:
             self._cache[static.tile_id] = self.model.predict_map(static)

@@ -166,12 +166,20 @@ def fingerprint(params: Params, train_tiles: Sequence[Tile], val_tiles: Sequence
 def training_tile_list(tiles: Sequence[Tile], params: Params) -> list[Tile]:
     """The tiles episodes are drawn from (uniformly): the training tiles (with their dihedral
     variants under ``train.augment: dihedral``), those with any target cell
-    ``train.damaged_tile_repeat`` times."""
+    ``train.damaged_tile_repeat`` times.
+
+    The variants are views of their tile and the repeats the same objects, so the list costs
+    no tile memory; the simulator keeps one copy of each tile's planes
+    (:mod:`floodrl.sim.planes`)."""
     repeat = params.train.damaged_tile_repeat
     grade = params.reward.target_min_grade
+    per_tile = 8 if params.train.augment == "dihedral" else 1
+    variants = augment(tiles, params.train.augment)
     out: list[Tile] = []
-    for tile in augment(tiles, params.train.augment):
-        out.extend([tile] * (repeat if bool((tile.damage >= grade).any()) else 1))
+    for i, tile in enumerate(tiles):  # a variant has its tile's targets
+        times = repeat if bool((tile.damage >= grade).any()) else 1
+        for v in variants[i * per_tile:(i + 1) * per_tile]:
+            out.extend([v] * times)
     return out
 
 

@@ -175,5 +175,11 @@ def shared_planes(sources: Sequence[Tile], n_slots: int | None, min_grade: int,
     planes = None if ref is None else ref()
     if planes is None:
         planes = TilePlanes(sources, n_slots, min_grade, layer_step_m, context_step_m, res)
-        _SHARED[key] = weakref.ref(planes, lambda _, key=key: _SHARED.pop(key, None))
+
+        def forget(dead: weakref.ReferenceType[TilePlanes],
+                   key: tuple[object, ...] = key) -> None:
+            if _SHARED.get(key) is dead:
+                del _SHARED[key]
+
+        _SHARED[key] = weakref.ref(planes, forget)
     return planes
