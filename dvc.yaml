@@ -163,6 +163,7 @@ stages:
       - floodrl/sim/fixtures.py
       - floodrl/sim/kernels.py
       - floodrl/sim/motion.py
+      - floodrl/sim/planes.py
       - floodrl/sim/render.py
       - floodrl/sim/shield.py
       - floodrl/sim/spawn.py
@@ -234,6 +235,7 @@ stages:
       - floodrl/sim/fixtures.py
       - floodrl/sim/kernels.py
       - floodrl/sim/motion.py
+      - floodrl/sim/planes.py
       - floodrl/sim/render.py
       - floodrl/sim/shield.py
       - floodrl/sim/spawn.py
@@ -309,6 +311,7 @@ stages:
       - floodrl/sim/fixtures.py
       - floodrl/sim/kernels.py
       - floodrl/sim/motion.py
+      - floodrl/sim/planes.py
       - floodrl/sim/render.py
       - floodrl/sim/shield.py
       - floodrl/sim/spawn.py

@@ -53,6 +53,7 @@ stages:
       - floodrl/sim/fixtures.py
       - floodrl/sim/kernels.py
       - floodrl/sim/motion.py
+      - floodrl/sim/planes.py
       - floodrl/sim/render.py
       - floodrl/sim/shield.py
       - floodrl/sim/spawn.py
