@@ -169,6 +169,7 @@ stages:
       - floodrl/sim/fixtures.py
       - floodrl/sim/kernels.py
       - floodrl/sim/motion.py
+      - floodrl/sim/planes.py
       - floodrl/sim/render.py
       - floodrl/sim/shield.py
       - floodrl/sim/spawn.py
@@ -242,6 +243,7 @@ stages:
       - floodrl/sim/fixtures.py
       - floodrl/sim/kernels.py
       - floodrl/sim/motion.py
+      - floodrl/sim/planes.py
       - floodrl/sim/render.py
       - floodrl/sim/shield.py
       - floodrl/sim/spawn.py
@@ -321,6 +323,7 @@ stages:
       - floodrl/sim/fixtures.py
       - floodrl/sim/kernels.py
       - floodrl/sim/motion.py
+      - floodrl/sim/planes.py
       - floodrl/sim/render.py
       - floodrl/sim/shield.py
       - floodrl/sim/spawn.py
