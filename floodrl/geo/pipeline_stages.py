@@ -1,12 +1,15 @@
 """The data stages of the DVC pipeline as library functions: fetch → vectors → tiles.
 
 Each takes the validated params and the repository root, reads its inputs, writes its outputs
-atomically at the paths of :mod:`floodrl.paths` and returns its metrics; ``pipeline/fetch.py``,
-``pipeline/vectors.py`` and ``pipeline/tiles.py`` only parse arguments and call these.
+at the paths of :mod:`floodrl.paths` as one set (:func:`floodrl.io.staged_outputs`: written aside
+and moved into place together at the end, so a failure leaves the previous set whole) and returns
+its metrics; ``pipeline/fetch.py``, ``pipeline/vectors.py`` and ``pipeline/tiles.py`` only parse
+arguments and call these.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 from typing import Any
@@ -18,10 +21,14 @@ from floodrl.config import Params
 from floodrl.geo.build import build_tileset, fuse_sources, read_vectors, write_vectors
 from floodrl.geo.plots import plot_tile_layers
 from floodrl.geo.scenario import SourceManifest, prepare_scenario
-from floodrl.geo.sources import load_sources
+from floodrl.geo.sources import SourceError, load_sources
 from floodrl.geo.tiles import index_frame, read_tiles, write_tile_index, write_zarr
 from floodrl.io import staged_outputs, write_json_atomic
 
+# What the fetch stage writes: the raw folder, replaced whole (dvc.yaml's outs of ``fetch``).
+FETCH_OUTPUTS = (paths.RAW_DIR,)
+# Everything the vectors stage writes, as one set (dvc.yaml's outs of ``vectors``).
+VECTORS_OUTPUTS = (paths.VECTORS, paths.FUSION_METRICS)
 # Everything the tiles stage writes, as one set (dvc.yaml's outs of ``tiles``).
 TILES_OUTPUTS = (
     *(paths.tile_store(split) for split in paths.SPLITS),
@@ -32,29 +39,75 @@ TILES_OUTPUTS = (
 
 
 def run_fetch(params: Params, root: Path, progress: bool = True) -> SourceManifest:
-    """Stage ``fetch``: generate, download or locate the raw sources; write the manifest."""
-    manifest = prepare_scenario(
-        params.data, root / paths.RAW_DIR, root / paths.CACHE_DIR, root, progress
-    )
-    manifest.write(root / paths.MANIFEST)
+    """Stage ``fetch``: generate, download or locate the raw sources; write the manifest.
+
+    ``data/raw/current`` (generated files and ``manifest.json``) is written aside and replaces
+    the previous folder whole at the end; downloads go to the persistent ``data/raw/cache``.
+
+    Raises:
+        SourceError: If a ``data.local.*`` file lies inside ``data/raw/current`` (the stage
+            replaces that folder), or as :func:`floodrl.geo.scenario.prepare_scenario` does.
+        OSError: If ``data/raw/current`` cannot be written; ``filename`` names it.
+    """
+    raw_dir = root / paths.RAW_DIR
+    if params.data.scenario == "local":
+        _check_outside(dataclasses.asdict(params.data.local), "data.local", root, raw_dir)
+    with staged_outputs(root, FETCH_OUTPUTS) as out:
+        staged = out[paths.RAW_DIR]
+        staged.mkdir()
+        manifest = _relocated(
+            prepare_scenario(params.data, staged, root / paths.CACHE_DIR, root, progress),
+            staged, raw_dir,
+        )
+        manifest.write(staged / paths.MANIFEST.relative_to(paths.RAW_DIR))
     return manifest
 
 
+def _check_outside(files: dict[str, Any], key: str, root: Path, folder: Path) -> None:
+    """Refuse a given file inside ``folder``, which the stage replaces whole."""
+    for name, value in files.items():
+        if value is None:
+            continue
+        path = Path(value) if Path(value).is_absolute() else root / value
+        if path.resolve().is_relative_to(folder.resolve()):
+            raise SourceError(f"{value}: file given as {key}.{name} lies inside {folder}, which "
+                              "the fetch stage replaces; move it elsewhere")
+
+
+def _relocated(manifest: SourceManifest, staged: Path, final: Path) -> SourceManifest:
+    """``manifest`` with the paths inside ``staged`` moved to the same place under ``final``."""
+    def moved(value: str) -> str:
+        path = Path(value)
+        return str(final / path.relative_to(staged)) if path.is_relative_to(staged) else value
+
+    return dataclasses.replace(
+        manifest,
+        ems=[moved(p) for p in manifest.ems],
+        osm=moved(manifest.osm) if manifest.osm else None,
+        dem=[moved(p) for p in manifest.dem],
+    )
+
+
 def run_vectors(params: Params, root: Path) -> dict[str, Any]:
-    """Stage ``vectors``: read and reproject the sources, fuse damage points with buildings."""
+    """Stage ``vectors``: read and reproject the sources, fuse damage points with buildings.
+
+    ``data/interim/vectors.gpkg`` and ``reports/fusion_metrics.json`` are written as one set.
+    """
     started = time.perf_counter()
     manifest = SourceManifest.read(root / paths.MANIFEST)
-    sources = load_sources(
-        [Path(p) for p in manifest.ems],
-        Path(manifest.osm) if manifest.osm else None,
-        [Path(p) for p in manifest.dem],
-        params.grid.crs,
-    )
-    vectors, metrics = fuse_sources(sources, params.fusion, params.grid)
-    write_vectors(vectors, root / paths.VECTORS)
-    metrics["scenario"] = manifest.scenario
-    metrics["seconds"] = round(time.perf_counter() - started, 2)
-    write_json_atomic(root / paths.FUSION_METRICS, metrics, default=float, nan_as_null=False)
+    # The set is made (its folders checked writable) before the sources are read and fused.
+    with staged_outputs(root, VECTORS_OUTPUTS) as out:
+        sources = load_sources(
+            [Path(p) for p in manifest.ems],
+            Path(manifest.osm) if manifest.osm else None,
+            [Path(p) for p in manifest.dem],
+            params.grid.crs,
+        )
+        vectors, metrics = fuse_sources(sources, params.fusion, params.grid)
+        metrics["scenario"] = manifest.scenario
+        write_vectors(vectors, out[paths.VECTORS])
+        metrics["seconds"] = round(time.perf_counter() - started, 2)
+        write_json_atomic(out[paths.FUSION_METRICS], metrics, default=float, nan_as_null=False)
     return metrics
 
 

@@ -1,6 +1,8 @@
 """The data stages end to end: fetch → vectors → tiles, on fixtures and on the real EMS data."""
 
+import errno
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -13,7 +15,16 @@ import yaml
 
 from floodrl import paths
 from floodrl.config import params_from_dict
-from floodrl.geo.pipeline_stages import run_fetch, run_tiles, run_vectors
+from floodrl.geo import pipeline_stages
+from floodrl.geo.pipeline_stages import (
+    FETCH_OUTPUTS,
+    TILES_OUTPUTS,
+    VECTORS_OUTPUTS,
+    run_fetch,
+    run_tiles,
+    run_vectors,
+)
+from floodrl.geo.scenario import SourceManifest
 from floodrl.geo.sources import SourceError, read_ems_product
 from floodrl.geo.tiles import TileSetError, read_tile_index, read_tiles
 
@@ -176,12 +187,20 @@ def test_real_aoi15_local_scenario(tmp_path: Path) -> None:
         assert (tile.damage[rows.to_numpy(), cols.to_numpy()] > 0).all()
 
 
-def _snapshot(root: Path) -> dict[str, tuple[int, int, bytes]]:
-    """Every output file of the tiles stage: inode, modification time and bytes."""
-    files = [p for p in sorted((root / paths.TILES_DIR).rglob("*")) if p.is_file()]
-    files += [root / paths.TILES_METRICS, root / paths.FIG1_TILE]
+def _snapshot(root: Path, outputs: tuple[Path, ...] = TILES_OUTPUTS
+              ) -> dict[str, tuple[int, int, bytes]]:
+    """Every file of a stage's outputs (files or folders): inode, modification time and bytes."""
+    files: list[Path] = []
+    for rel in outputs:
+        path = root / rel
+        files += sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
     return {str(p.relative_to(root)): (p.stat().st_ino, p.stat().st_mtime_ns, p.read_bytes())
             for p in files}
+
+
+def _litter(root: Path) -> list[Path]:
+    """Hidden files and folders (staged, temporary or backup copies) anywhere under ``root``."""
+    return sorted(p for p in root.rglob(".*"))
 
 
 def test_a_bad_figure_tile_is_refused_before_anything_is_written(
@@ -215,3 +234,113 @@ def test_a_read_only_tiles_folder_leaves_the_stores_whole(
     assert _snapshot(tmp_path) == before
     assert sorted(p.name for p in (tmp_path / paths.TILES_DIR).iterdir()) == [
         "index.gpkg", "test.zarr", "train.zarr", "val.zarr"]
+
+
+def _synthetic(seed: int) -> Any:
+    return params_from_dict({"data": {"scenario": "synthetic", "seed": seed, "synthetic": {
+        "width_km": 3, "height_km": 2, "n_villages": 2, "n_farms": 6}}})
+
+
+def _half_written_manifest(manifest: SourceManifest, path: Path) -> Path:
+    """A manifest writer that stops on a full disk halfway through the file."""
+    path.write_text('{"scenario": ')
+    raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+
+def test_fetch_replaces_the_raw_folder_whole(tmp_path: Path, make_read_only: Any,
+                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    root = tmp_path / "repo"
+    manifest = run_fetch(_synthetic(11), root, progress=False)
+    raw = root / paths.RAW_DIR
+    # Written aside, the manifest still names the files where they end up.
+    synthetic = raw / "synthetic"
+    assert [Path(manifest.ems[0]).parent, Path(manifest.dem[0]).parents[1]] == [synthetic] * 2
+    assert SourceManifest.read(root / paths.MANIFEST) == manifest
+    assert all(Path(p).exists() for p in [*manifest.ems, *manifest.dem, str(manifest.osm)])
+    before = _snapshot(root, FETCH_OUTPUTS)
+    assert len(before) > 5
+
+    # A failure midway, after the new sources were generated (the manifest half-written):
+    # neither new sources beside the old manifest nor a torn manifest.
+    with monkeypatch.context() as patch:
+        patch.setattr(SourceManifest, "write", _half_written_manifest)
+        with pytest.raises(OSError) as failed:
+            run_fetch(_synthetic(12), root, progress=False)
+    assert failed.value.errno == errno.ENOSPC and failed.value.filename == str(raw)
+    assert _snapshot(root, FETCH_OUTPUTS) == before
+    assert _litter(root) == []
+
+    # Read-only data/raw, through the CLI: one line naming the folder, the old one whole.
+    raw_yaml = yaml.safe_load((REPO / "params.yaml").read_text())
+    raw_yaml["data"].update({"scenario": "synthetic", "seed": 12})
+    raw_yaml["data"]["synthetic"].update({"width_km": 3, "height_km": 2, "n_villages": 2,
+                                          "n_farms": 6})
+    (root / "params.yaml").write_text(yaml.safe_dump(raw_yaml))
+    problem = make_read_only(raw.parent)
+    done = subprocess.run([sys.executable, "-m", "pipeline.fetch", "--root", str(root)],
+                          cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)},
+                          capture_output=True, text=True, check=False)
+    assert done.returncode == 1, done.stderr[-2000:]
+    assert done.stderr.splitlines()[-1:] == [f"error: {raw}: {problem}"]
+    assert "Traceback" not in done.stderr
+    assert _snapshot(root, FETCH_OUTPUTS) == before
+    make_read_only.restore()
+
+    # Writable again: the new set replaces the old one whole, nothing left beside it.
+    run_fetch(_synthetic(12), root, progress=False)
+    after = _snapshot(root, FETCH_OUTPUTS)
+    assert after.keys() == before.keys()
+    assert all(after[name][0] != before[name][0] for name in after)  # every file is new
+    assert _litter(root) == []
+
+
+def test_fetch_refuses_a_local_file_inside_the_folder_it_replaces(tmp_path: Path) -> None:
+    inside = tmp_path / paths.RAW_DIR / "mine.osm"
+    inside.parent.mkdir(parents=True)
+    inside.write_text("<osm/>")
+    (tmp_path / "ems").mkdir()
+    params = _params({"ems": str(tmp_path / "ems"), "osm": str(paths.RAW_DIR / "mine.osm")})
+    with pytest.raises(SourceError, match=r"^data/raw/current/mine.osm: file given as "
+                       r"data.local.osm lies inside .*data/raw/current, which the fetch stage "
+                       r"replaces; move it elsewhere$"):
+        run_fetch(params, tmp_path, progress=False)
+    assert inside.read_text() == "<osm/>"
+    assert sorted(p.name for p in (tmp_path / paths.RAW_DIR).iterdir()) == ["mine.osm"]
+
+
+def _full_disk(path: Path, payload: Any, **_: Any) -> Path:
+    raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+
+def test_vectors_outputs_are_replaced_as_one_set(
+    tiny_aoi: dict[str, Path], tmp_path: Path, make_read_only: Any,
+    monkeypatch: pytest.MonkeyPatch
+) -> None:
+    params = _params({"ems": str(tiny_aoi["ems"]), "osm": str(tiny_aoi["osm"])})
+    run_fetch(params, tmp_path, progress=False)
+    run_vectors(params, tmp_path)
+    before = _snapshot(tmp_path, VECTORS_OUTPUTS)
+    assert len(before) == 2
+
+    # Read-only reports/: before, a new vectors.gpkg landed beside the old fusion metrics.
+    problem = make_read_only(tmp_path / "reports")
+    with pytest.raises(OSError) as failed:
+        run_vectors(params, tmp_path)
+    assert failed.value.filename == str(tmp_path / paths.FUSION_METRICS)
+    assert failed.value.strerror.lower() == problem
+    assert _snapshot(tmp_path, VECTORS_OUTPUTS) == before
+    make_read_only.restore()
+
+    # The metrics writer fails after the GeoPackage was written: nothing moves.
+    with monkeypatch.context() as patch:
+        patch.setattr(pipeline_stages, "write_json_atomic", _full_disk)
+        with pytest.raises(OSError) as failed:
+            run_vectors(params, tmp_path)
+    assert failed.value.filename == str(tmp_path / paths.FUSION_METRICS)
+    assert _snapshot(tmp_path, VECTORS_OUTPUTS) == before
+    assert _litter(tmp_path) == []
+
+    run_vectors(params, tmp_path)
+    after = _snapshot(tmp_path, VECTORS_OUTPUTS)
+    assert all(after[name][0] != before[name][0] for name in before)
+    assert _litter(tmp_path) == []
