@@ -20,7 +20,7 @@ import logging
 import sys
 from pathlib import Path
 
-from floodrl.cli import USER_ERRORS
+from floodrl.cli import USER_ERRORS, error_line
 from floodrl.config import load_params, replace
 from floodrl.experiment.hpo import run_hpo
 
@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
         hpo = replace(params.hpo, **overrides)
         run_hpo(params, root, hpo, search=not args.select_only, select=not args.search_only)
     except USER_ERRORS as error:
-        print(f"error: {error}", file=sys.stderr)
+        print(f"error: {error_line(error)}", file=sys.stderr)
         return 1
     return 0
 

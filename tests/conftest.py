@@ -1,11 +1,12 @@
-"""Fixtures shared by the test folders: faults of the file system (read-only folder, full disk)."""
+"""Fixtures shared by the test folders: faults of the file system (read-only folder, full disk),
+and snapshots of a stage's outputs to check that a failure left them whole."""
 
 from __future__ import annotations
 
 import os
 import shutil
 import subprocess
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
 import pytest
@@ -70,3 +71,20 @@ def small_disk(tmp_path: Path) -> Iterator[Path]:
         yield mount
     finally:
         subprocess.run(["umount", str(mount)], check=False)
+
+
+def output_files(root: Path, outputs: Iterable[Path]) -> dict[str, tuple[int, int, bytes]]:
+    """Every file of a stage's outputs (files or folders, relative to ``root``): inode,
+    modification time and bytes, so a rewrite with the same content still shows."""
+    files: list[Path] = []
+    for rel in outputs:
+        path = root / rel
+        files += sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
+    return {str(p.relative_to(root)): (p.stat().st_ino, p.stat().st_mtime_ns, p.read_bytes())
+            for p in files}
+
+
+def hidden_entries(root: Path) -> list[Path]:
+    """Hidden files and folders anywhere under ``root``: staged, temporary or backup copies a
+    stage left behind."""
+    return sorted(root.rglob(".*"))

@@ -37,7 +37,7 @@ from floodrl.experiment.hpo_objective import (
     TrialObjective,
     ppo_train_and_validate,
 )
-from floodrl.experiment.hpo_report import write_study_reports
+from floodrl.experiment.hpo_report import output_paths, write_study_reports
 from floodrl.experiment.hpo_select import run_selection
 from floodrl.experiment.hpo_study import (
     MAX_CONSECUTIVE_FAILURES,
@@ -56,13 +56,20 @@ from floodrl.experiment.methods import lawnmower_factory
 from floodrl.experiment.prior_channels import attach_prior, fit_prior, uses_context
 from floodrl.experiment.tracking import log_to_run, redact_uri
 from floodrl.experiment.train import tiles_digest
+from floodrl.io import OutputSet, staged_outputs
 
 log = logging.getLogger(__name__)
+
+# What every search writes (a ``--search-only`` worker too), then what the selection adds: the
+# outs of hpo/dvc.yaml. The stage writes them as one set (floodrl.io.OutputSet).
+HPO_SEARCH_OUTPUTS = (paths.HPO_FRONT_CSV, paths.HPO_TRIALS_CSV, paths.HPO_RUN_RECORD)
+HPO_OUTPUTS = (*HPO_SEARCH_OUTPUTS, paths.HPO_CANDIDATE_EPISODES, paths.HPO_FIG4,
+               paths.HPO_SELECTION, paths.HPO_MODEL)
 
 
 def run_search(params: Params, root: Path, hpo: Hpo,
                train_and_validate: TrainAndValidate, tiles_digest: str,
-               track: bool = True) -> optuna.Study:
+               track: bool = True, outputs: OutputSet | None = None) -> optuna.Study:
     """Join or create the study and work until it holds ``hpo.n_trials`` completed trials.
 
     Args:
@@ -73,6 +80,8 @@ def run_search(params: Params, root: Path, hpo: Hpo,
             :func:`floodrl.experiment.hpo_objective.ppo_train_and_validate`).
         tiles_digest: Digest of the training and validation tiles (part of the fingerprint).
         track: Log the study and its trials to MLflow.
+        outputs: The stage's output set, to write ``reports/hpo/mlflow.json`` staged (default:
+            in place).
 
     Returns:
         The study, with every worker's trials.
@@ -83,7 +92,8 @@ def run_search(params: Params, root: Path, hpo: Hpo,
     url = storage_url(hpo, root)
     study = open_study(url, hpo, distributed=hpo.storage is not None)
     claim_fingerprint(study, search_fingerprint(params, hpo, tiles_digest), url)
-    parent = study_run(study, params, hpo, root, url) if track else None
+    record = output_paths(root, outputs)(paths.HPO_RUN_RECORD)
+    parent = study_run(study, params, hpo, root, url, record) if track else None
     log.info("study %r in %s; browse with: optuna-dashboard %s", hpo.study, redact_uri(url),
              redact_uri(url))
     done = len(complete_trials(study))
@@ -102,12 +112,15 @@ def run_search(params: Params, root: Path, hpo: Hpo,
     return study
 
 
-def log_front(study: optuna.Study, params: Params, hpo: Hpo, root: Path) -> None:
-    """Front size and completed trials on the study's MLflow run, with the CSV reports."""
-    parent = study_run(study, params, hpo, root, storage_url(hpo, root))
+def log_front(study: optuna.Study, params: Params, hpo: Hpo, root: Path,
+              outputs: OutputSet | None = None) -> None:
+    """Front size and completed trials on the study's MLflow run, with the CSV reports (read
+    from ``outputs``, the stage's output set, where given)."""
+    at = output_paths(root, outputs)
+    parent = study_run(study, params, hpo, root, storage_url(hpo, root), at(paths.HPO_RUN_RECORD))
     log_to_run(parent.run_id, {"n_complete": float(len(complete_trials(study))),
                                "front_size": float(len(study.best_trials))},
-               [Path(root) / paths.HPO_FRONT_CSV, Path(root) / paths.HPO_TRIALS_CSV], "hpo")
+               [at(paths.HPO_FRONT_CSV), at(paths.HPO_TRIALS_CSV)], "hpo")
 
 
 def run_hpo(params: Params, root: Path, hpo: Hpo | None = None, *, search: bool = True,
@@ -125,12 +138,18 @@ def run_hpo(params: Params, root: Path, hpo: Hpo | None = None, *, search: bool 
         train_and_validate: Trial objective; PPO on the stored tiles by default.
         baseline: The Lawnmower; ``floodrl.planners.lawnmower`` by default.
 
+    Its outputs (:data:`HPO_OUTPUTS`; :data:`HPO_SEARCH_OUTPUTS` without ``select``) are
+    written aside and moved into place together at the end: a failure, a read-only folder or a
+    full disk leaves the previous set whole (the study itself persists in its storage). The
+    tiles are checked and the folders found writable before the first trial.
+
     Returns:
         ``{"front": [...], "selection": {...}}`` (selection only when ``select``).
 
     Raises:
         HpoError: Without training, validation or (to select) test tiles, or as
             :func:`run_search` and :func:`floodrl.experiment.hpo_select.run_selection` do.
+        OSError: If an output cannot be written; ``filename`` names it.
     """
     params = apply_profile(params)
     hpo = hpo or params.hpo
@@ -140,33 +159,35 @@ def run_hpo(params: Params, root: Path, hpo: Hpo | None = None, *, search: bool 
     if not train_tiles or not val_tiles:
         raise HpoError(f"{root / paths.TILES_DIR}: the search needs training and validation "
                        "tiles")
+    test_tiles = stage_inputs.load_split(params, root, "test") if select else []
+    if select and not test_tiles:
+        raise HpoError(f"{root / paths.tile_store('test')}: no test tiles")
     digest = tiles_digest(train_tiles) + tiles_digest(val_tiles)
     prior = None
     if uses_context(params.observation):
         prior = fit_prior(params, train_tiles, val_tiles)
         train_tiles = attach_prior(train_tiles, prior)
         val_tiles = attach_prior(val_tiles, prior)
+        test_tiles = attach_prior(test_tiles, prior)
     out: dict[str, Any] = {}
-    if search:
-        study = run_search(params, root, hpo,
-                           train_and_validate or ppo_train_and_validate(train_tiles, val_tiles),
-                           digest)
-    else:
-        url = storage_url(hpo, root)
-        study = open_study(url, hpo, distributed=hpo.storage is not None)
-        claim_fingerprint(study, search_fingerprint(params, hpo, digest), url)
-    front = write_study_reports(study, root)
-    log_front(study, params, hpo, root)
-    out["front"] = front.to_dict(orient="records")
-    if select:
-        test_tiles = stage_inputs.load_split(params, root, "test")
-        if not test_tiles:
-            raise HpoError(f"{root / paths.tile_store('test')}: no test tiles")
-        if prior is not None:
-            test_tiles = attach_prior(test_tiles, prior)
-        classes = stage_inputs.tile_classes(root) if (root / paths.TILE_INDEX).exists() else {}
-        if baseline is None:
-            baseline = lawnmower_factory(params, test_tiles[0].size_m[1])
-        out["selection"] = run_selection(params, root, hpo, study, train_tiles, val_tiles,
-                                         test_tiles, baseline, classes)
+    with staged_outputs(root, HPO_OUTPUTS if select else HPO_SEARCH_OUTPUTS) as outputs:
+        if search:
+            study = run_search(
+                params, root, hpo,
+                train_and_validate or ppo_train_and_validate(train_tiles, val_tiles), digest,
+                outputs=outputs)
+        else:
+            url = storage_url(hpo, root)
+            study = open_study(url, hpo, distributed=hpo.storage is not None)
+            claim_fingerprint(study, search_fingerprint(params, hpo, digest), url)
+        front = write_study_reports(study, root, outputs)
+        log_front(study, params, hpo, root, outputs)
+        out["front"] = front.to_dict(orient="records")
+        if select:
+            classes = (stage_inputs.tile_classes(root) if (root / paths.TILE_INDEX).exists()
+                       else {})
+            if baseline is None:
+                baseline = lawnmower_factory(params, test_tiles[0].size_m[1])
+            out["selection"] = run_selection(params, root, hpo, study, train_tiles, val_tiles,
+                                             test_tiles, baseline, classes, outputs=outputs)
     return out

@@ -8,7 +8,7 @@ selection (discovery, then coverage, then survival).
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +19,7 @@ from optuna.trial import FrozenTrial
 from floodrl import paths
 from floodrl.experiment.hpo_space import flat_config
 from floodrl.experiment.hpo_study import ATTR_CONFIG, ATTR_REJECTED, ATTR_WORKER, OBJECTIVES
-from floodrl.io import write_csv_atomic
+from floodrl.io import OutputSet, write_csv_atomic
 
 # Floats in the report CSVs, as in the other stages' tables.
 FLOAT_FORMAT = "%.6g"
@@ -73,11 +73,27 @@ def write_report_csv(frame: pd.DataFrame, path: Path) -> Path:
     return write_csv_atomic(frame, path, float_format=FLOAT_FORMAT)
 
 
-def write_study_reports(study: optuna.Study, root: Path) -> pd.DataFrame:
-    """Write ``reports/hpo/pareto_front.csv`` and ``trials.csv``; return the front."""
+def output_paths(root: Path, outputs: OutputSet | None) -> Callable[[Path], Path]:
+    """Where to write an output given its path relative to ``root``: its staged path in
+    ``outputs`` (the stage's :class:`floodrl.io.OutputSet`), or in place without one."""
+    if outputs is not None:
+        return outputs.path
+    return lambda rel: Path(root) / rel
+
+
+def write_study_reports(study: optuna.Study, root: Path,
+                        outputs: OutputSet | None = None) -> pd.DataFrame:
+    """Write ``reports/hpo/pareto_front.csv`` and ``trials.csv``; return the front.
+
+    Args:
+        study: The study (every worker's trials).
+        root: Repository root.
+        outputs: The stage's output set, to write the tables staged (default: in place).
+    """
+    at = output_paths(root, outputs)
     front = front_frame(study)
-    write_report_csv(front, Path(root) / paths.HPO_FRONT_CSV)
-    write_report_csv(trials_frame(study), Path(root) / paths.HPO_TRIALS_CSV)
+    write_report_csv(front, at(paths.HPO_FRONT_CSV))
+    write_report_csv(trials_frame(study), at(paths.HPO_TRIALS_CSV))
     return front
 
 

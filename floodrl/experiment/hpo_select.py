@@ -23,7 +23,7 @@ import optuna
 from floodrl import paths
 from floodrl.config import Hpo, Params, replace
 from floodrl.experiment.hpo_figure import fig4_candidates
-from floodrl.experiment.hpo_report import rank_front, write_report_csv
+from floodrl.experiment.hpo_report import output_paths, rank_front, write_report_csv
 from floodrl.experiment.hpo_space import TrialConfig, apply_config, flat_config
 from floodrl.experiment.hpo_study import (
     ATTR_CONFIG,
@@ -39,7 +39,7 @@ from floodrl.experiment.stats import summarize
 from floodrl.experiment.tracking import log_to_run, nested_run, null_run
 from floodrl.experiment.train import imitation_teacher, train_agent
 from floodrl.experiment.validation import is_better
-from floodrl.io import write_atomic, write_json_atomic
+from floodrl.io import OutputSet, write_atomic, write_json_atomic
 from floodrl.tile import Tile
 
 _REPORTED = ("discovery", "coverage", "crash_rate", "survival_steps")
@@ -54,7 +54,7 @@ def run_selection(params: Params, root: Path, hpo: Hpo, study: optuna.Study,
                   train_tiles: Sequence[Tile], val_tiles: Sequence[Tile],
                   test_tiles: Sequence[Tile], baseline: Any,
                   tile_classes: Mapping[str, str] | None = None,
-                  track: bool = True) -> dict[str, Any]:
+                  track: bool = True, outputs: OutputSet | None = None) -> dict[str, Any]:
     """Retrain the top front candidates with fresh seeds, test them beside the Lawnmower, draw
     Fig. 4 and pick the agent.
 
@@ -70,6 +70,7 @@ def run_selection(params: Params, root: Path, hpo: Hpo, study: optuna.Study,
         baseline: The Lawnmower (a controller, or a factory taking the bank of environments).
         tile_classes: ``tile_id → class`` for the summary groups.
         track: Log the candidates as nested MLflow runs of the study's run.
+        outputs: The stage's output set, to write the four files staged (default: in place).
 
     Returns:
         The selection summary written to ``reports/hpo/selection.json``.
@@ -81,7 +82,9 @@ def run_selection(params: Params, root: Path, hpo: Hpo, study: optuna.Study,
     if not front:
         raise HpoError(f"study {study.study_name!r}: no completed trial to select from")
     candidates = rank_front(front, hpo.candidates)
-    parent = study_run(study, params, hpo, root, storage_url(hpo, root)) if track else None
+    at = output_paths(root, outputs)
+    parent = study_run(study, params, hpo, root, storage_url(hpo, root),
+                       at(paths.HPO_RUN_RECORD)) if track else None
     timesteps = hpo.retrain_timesteps or params.train.total_timesteps
     work = Path(root) / paths.HPO_WORK_DIR / study.study_name
     entries: list[dict[str, Any]] = []
@@ -124,12 +127,12 @@ def run_selection(params: Params, root: Path, hpo: Hpo, study: optuna.Study,
                          observation=params.observation, reward=params.reward,
                          spawn=params.spawn, spawn_mode=params.spawn.test,
                          tile_classes=tile_classes, deterministic=params.evaluate.deterministic)
-    write_report_csv(table.rows, Path(root) / paths.HPO_CANDIDATE_EPISODES)
+    write_report_csv(table.rows, at(paths.HPO_CANDIDATE_EPISODES))
     summary = summarize(table.rows, params.evaluate.confidence)
-    fig4_candidates(table.rows, chosen["method"], Path(root) / paths.HPO_FIG4,
+    fig4_candidates(table.rows, chosen["method"], at(paths.HPO_FIG4),
                     params.evaluate.confidence, params.figures.dpi)
     chosen_model: Path = chosen["model"]
-    write_atomic(Path(root) / paths.HPO_MODEL, lambda tmp: shutil.copyfile(chosen_model, tmp))
+    write_atomic(at(paths.HPO_MODEL), lambda tmp: shutil.copyfile(chosen_model, tmp))
 
     overall = summary.get("all", {})
     selection = {
@@ -145,7 +148,7 @@ def run_selection(params: Params, root: Path, hpo: Hpo, study: optuna.Study,
         "lawnmower": {"test": overall.get(LAWNMOWER, {})},
         "test": summary,
     }
-    write_json_atomic(Path(root) / paths.HPO_SELECTION, selection)
+    write_json_atomic(at(paths.HPO_SELECTION), selection)
     if parent is not None:
         log_to_run(parent.run_id, {
             "chosen_trial": float(chosen["trial"]),
@@ -155,6 +158,6 @@ def run_selection(params: Params, root: Path, hpo: Hpo, study: optuna.Study,
             **{f"lawnmower_test_{m}": overall.get(LAWNMOWER, {}).get(m, {}).get("mean",
                                                                                  math.nan)
                for m in _REPORTED},
-        }, [Path(root) / p for p in (paths.HPO_SELECTION, paths.HPO_CANDIDATE_EPISODES,
+        }, [at(p) for p in (paths.HPO_SELECTION, paths.HPO_CANDIDATE_EPISODES,
                                      paths.HPO_FIG4)], "hpo")
     return selection

@@ -498,18 +498,19 @@ def open_tracking_store(root: Path) -> None:
         MlflowClient(uri)
 
 
-def study_run(study: optuna.Study, params: Params, hpo: Hpo, root: Path, url: str) -> RunRef:
+def study_run(study: optuna.Study, params: Params, hpo: Hpo, root: Path, url: str,
+              record: Path | None = None) -> RunRef:
     """The study's MLflow run (created by the first worker, :func:`tracking.shared_run`).
 
-    Also writes ``reports/hpo/mlflow.json`` (run, experiment, study, redacted storage and
-    tracking URIs), so the DVC stage points to the run.
+    Also writes ``record`` (default ``reports/hpo/mlflow.json``: run, experiment, study,
+    redacted storage and tracking URIs), so the DVC stage points to the run.
     """
     open_tracking_store(root)
     run = shared_run("hpo", _logged_sections(params, hpo), root, params.data.scenario,
                      _StudyRunRegistry(study),
                      {"optuna_study": study.study_name, "optuna_storage": redact_uri(url)},
                      SETTLE_S)
-    write_json_atomic(root / paths.HPO_RUN_RECORD, {
+    write_json_atomic(record or root / paths.HPO_RUN_RECORD, {
         "stage": "hpo", "run_id": run.run_id, "experiment_id": run.experiment_id,
         "study": study.study_name, "storage": redact_uri(url),
         "tracking_uri": redact_uri(tracking_uri(root))})

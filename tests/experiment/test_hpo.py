@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import errno
+import json
 import math
 import multiprocessing
 import os
@@ -36,6 +38,7 @@ from floodrl.config import (
 )
 from floodrl.experiment import hpo as H
 from floodrl.experiment import hpo_report as R
+from floodrl.experiment import hpo_select
 from floodrl.experiment import hpo_study as S
 from floodrl.experiment.hpo_objective import TrainAndValidate
 from floodrl.experiment.hpo_space import (
@@ -48,6 +51,7 @@ from floodrl.experiment.tracking import redact_uri
 from floodrl.geo.tiles import TileSet, write_zarr
 from floodrl.sim.fixtures import make_tile
 from floodrl.tile import LAYERS
+from tests.conftest import hidden_entries, output_files
 
 REPO = Path(__file__).resolve().parents[2]
 TABLE1 = {
@@ -238,10 +242,8 @@ TINY = {
 }
 
 
-@pytest.fixture(scope="module")
-def tiny_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A repository root with three tiny splits and a params.yaml sized for seconds."""
-    root = tmp_path_factory.mktemp("hporoot")
+def _tiny_repo(root: Path) -> Path:
+    """``root`` made a repository with three tiny splits and a params.yaml sized for seconds."""
     tiles = root / "data" / "tiles"
     _write_split(tiles / "train.zarr", [make_tile("village", seed=s) for s in (1, 2)], "train")
     _write_split(tiles / "val.zarr", [make_tile("village", seed=3)], "val")
@@ -255,6 +257,12 @@ def tiny_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
                        "heartbeat_interval_s": 1, "grace_period_s": 3})
     (root / "params.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
     return root
+
+
+@pytest.fixture(scope="module")
+def tiny_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A repository root with three tiny splits (:func:`_tiny_repo`)."""
+    return _tiny_repo(tmp_path_factory.mktemp("hporoot"))
 
 
 @pytest.fixture(scope="module")
@@ -311,6 +319,60 @@ def test_tiny_study_end_to_end(tiny_root: Path, mlflow_db: str) -> None:
     assert again["selection"]["chosen"] == selection["chosen"]
     assert [c["val"] for c in again["selection"]["candidates"]] == \
         [c["val"] for c in selection["candidates"]]
+
+
+def _fig4_on_a_full_disk(rows: pd.DataFrame, chosen: str, path: Path, *_: Any) -> Path:
+    raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+
+@pytest.mark.slow
+def test_the_outputs_are_replaced_as_one_set(tmp_path: Path, mlflow_db: str,
+                                             make_read_only: Any) -> None:
+    """A failure midway, or a read-only folder, leaves the previous set of reports/hpo and
+    models/hpo_agent.zip whole: no new front beside an old selection (issue 14 item 4)."""
+    root = _tiny_repo(tmp_path / "repo")
+    params = load_params(root / "params.yaml")
+    calls: list[Params] = []
+    H.run_hpo(params, root, replace(params.hpo, study="set-a"),
+              train_and_validate=_fake_objective(calls))
+    before = output_files(root, H.HPO_OUTPUTS)
+    assert len(before) == len(H.HPO_OUTPUTS) == 7
+    second = replace(params.hpo, study="set-b")
+
+    # Fig. 4 fails on a full disk after the front, the trials, the run record and the candidate
+    # episodes were written: none of them moves.
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(hpo_select, "fig4_candidates", _fig4_on_a_full_disk)
+        with pytest.raises(OSError) as failed:
+            H.run_hpo(params, root, second, train_and_validate=_fake_objective(calls))
+    assert failed.value.errno == errno.ENOSPC
+    assert failed.value.filename == str(root / paths.HPO_FIG4)
+    assert output_files(root, H.HPO_OUTPUTS) == before
+    assert hidden_entries(root / "reports") + hidden_entries(root / "models") == []
+
+    # Read-only reports/hpo, through the CLI: one line naming the file, before the first trial.
+    problem = make_read_only(root / paths.HPO_REPORT_DIR)
+    done = subprocess.run([sys.executable, "-m", "pipeline.hpo", "--root", str(root),
+                           "--study", "set-b"], cwd=REPO,
+                          env={**os.environ, "PYTHONPATH": str(REPO)},
+                          capture_output=True, text=True, check=False)
+    assert done.returncode == 1, done.stderr[-2000:]
+    assert done.stderr.splitlines()[-1:] == [f"error: {root / paths.HPO_FRONT_CSV}: {problem}"]
+    assert "Traceback" not in done.stderr
+    assert output_files(root, H.HPO_OUTPUTS) == before
+    make_read_only.restore()
+
+    # Writable again: the selection of the finished study replaces every file.
+    H.run_hpo(params, root, second, search=False)
+    after = output_files(root, H.HPO_OUTPUTS)
+    assert all(after[name][0] != before[name][0] for name in before)
+    assert json.loads((root / paths.HPO_SELECTION).read_text())["study"] == "set-b"
+    # A search-only worker writes its three files; the selection's keep their old versions.
+    H.run_hpo(params, root, second, select=False)
+    worker = output_files(root, H.HPO_OUTPUTS)
+    searched = {str(p) for p in H.HPO_SEARCH_OUTPUTS}
+    assert all((worker[name][0] != after[name][0]) == (name in searched) for name in after)
+    assert hidden_entries(root / "reports") + hidden_entries(root / "models") == []
 
 
 # --- Workers sharing one study (a fresh SQLite or PostgreSQL database; a kill) --------------

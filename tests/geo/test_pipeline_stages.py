@@ -27,6 +27,7 @@ from floodrl.geo.pipeline_stages import (
 from floodrl.geo.scenario import SourceManifest
 from floodrl.geo.sources import SourceError, read_ems_product
 from floodrl.geo.tiles import TileSetError, read_tile_index, read_tiles
+from tests.conftest import hidden_entries, output_files
 
 from .conftest import EMS_REAL, SRTM_REAL, X0, Y0, building, write_osm_xml
 
@@ -189,18 +190,7 @@ def test_real_aoi15_local_scenario(tmp_path: Path) -> None:
 
 def _snapshot(root: Path, outputs: tuple[Path, ...] = TILES_OUTPUTS
               ) -> dict[str, tuple[int, int, bytes]]:
-    """Every file of a stage's outputs (files or folders): inode, modification time and bytes."""
-    files: list[Path] = []
-    for rel in outputs:
-        path = root / rel
-        files += sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
-    return {str(p.relative_to(root)): (p.stat().st_ino, p.stat().st_mtime_ns, p.read_bytes())
-            for p in files}
-
-
-def _litter(root: Path) -> list[Path]:
-    """Hidden files and folders (staged, temporary or backup copies) anywhere under ``root``."""
-    return sorted(p for p in root.rglob(".*"))
+    return output_files(root, outputs)
 
 
 def test_a_bad_figure_tile_is_refused_before_anything_is_written(
@@ -268,7 +258,7 @@ def test_fetch_replaces_the_raw_folder_whole(tmp_path: Path, make_read_only: Any
             run_fetch(_synthetic(12), root, progress=False)
     assert failed.value.errno == errno.ENOSPC and failed.value.filename == str(raw)
     assert _snapshot(root, FETCH_OUTPUTS) == before
-    assert _litter(root) == []
+    assert hidden_entries(root) == []
 
     # Read-only data/raw, through the CLI: one line naming the folder, the old one whole.
     raw_yaml = yaml.safe_load((REPO / "params.yaml").read_text())
@@ -291,7 +281,7 @@ def test_fetch_replaces_the_raw_folder_whole(tmp_path: Path, make_read_only: Any
     after = _snapshot(root, FETCH_OUTPUTS)
     assert after.keys() == before.keys()
     assert all(after[name][0] != before[name][0] for name in after)  # every file is new
-    assert _litter(root) == []
+    assert hidden_entries(root) == []
 
 
 def test_fetch_refuses_a_local_file_inside_the_folder_it_replaces(tmp_path: Path) -> None:
@@ -338,9 +328,9 @@ def test_vectors_outputs_are_replaced_as_one_set(
             run_vectors(params, tmp_path)
     assert failed.value.filename == str(tmp_path / paths.FUSION_METRICS)
     assert _snapshot(tmp_path, VECTORS_OUTPUTS) == before
-    assert _litter(tmp_path) == []
+    assert hidden_entries(tmp_path) == []
 
     run_vectors(params, tmp_path)
     after = _snapshot(tmp_path, VECTORS_OUTPUTS)
     assert all(after[name][0] != before[name][0] for name in before)
-    assert _litter(tmp_path) == []
+    assert hidden_entries(tmp_path) == []
