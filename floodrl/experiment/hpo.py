@@ -163,14 +163,13 @@ def run_hpo(params: Params, root: Path, hpo: Hpo | None = None, *, search: bool 
     if select and not test_tiles:
         raise HpoError(f"{root / paths.tile_store('test')}: no test tiles")
     digest = tiles_digest(train_tiles) + tiles_digest(val_tiles)
-    prior = None
-    if uses_context(params.observation):
-        prior = fit_prior(params, train_tiles, val_tiles)
-        train_tiles = attach_prior(train_tiles, prior)
-        val_tiles = attach_prior(val_tiles, prior)
-        test_tiles = attach_prior(test_tiles, prior)
     out: dict[str, Any] = {}
+    # Made (its folders checked writable) before the prior is fitted and the first trial runs.
     with staged_outputs(root, HPO_OUTPUTS if select else HPO_SEARCH_OUTPUTS) as outputs:
+        if uses_context(params.observation):
+            prior = fit_prior(params, train_tiles, val_tiles)
+            train_tiles, val_tiles, test_tiles = (attach_prior(tiles, prior) for tiles in
+                                                  (train_tiles, val_tiles, test_tiles))
         if search:
             study = run_search(
                 params, root, hpo,

@@ -321,6 +321,13 @@ def test_tiny_study_end_to_end(tiny_root: Path, mlflow_db: str) -> None:
         [c["val"] for c in selection["candidates"]]
 
 
+def test_the_stage_stages_exactly_its_dvc_outs() -> None:
+    outs = yaml.safe_load((REPO / "hpo" / "dvc.yaml").read_text())["stages"]["hpo"]["outs"]
+    declared = {next(iter(out)) if isinstance(out, dict) else out for out in outs}
+    assert {str(p) for p in H.HPO_OUTPUTS} == declared
+    assert set(H.HPO_SEARCH_OUTPUTS) < set(H.HPO_OUTPUTS)
+
+
 def _fig4_on_a_full_disk(rows: pd.DataFrame, chosen: str, path: Path, *_: Any) -> Path:
     raise OSError(errno.ENOSPC, "No space left on device", str(path))
 
@@ -331,20 +338,22 @@ def test_the_outputs_are_replaced_as_one_set(tmp_path: Path, mlflow_db: str,
     """A failure midway, or a read-only folder, leaves the previous set of reports/hpo and
     models/hpo_agent.zip whole: no new front beside an old selection (issue 14 item 4)."""
     root = _tiny_repo(tmp_path / "repo")
+    raw = yaml.safe_load((root / "params.yaml").read_text())
+    raw["observation"]["context_window_m"] = None  # no prior to fit: seconds saved
+    (root / "params.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
     params = load_params(root / "params.yaml")
-    calls: list[Params] = []
-    H.run_hpo(params, root, replace(params.hpo, study="set-a"),
-              train_and_validate=_fake_objective(calls))
+    hpo = replace(params.hpo, study="one-set")
+    H.run_hpo(params, root, hpo, train_and_validate=_fake_objective([]))
     before = output_files(root, H.HPO_OUTPUTS)
     assert len(before) == len(H.HPO_OUTPUTS) == 7
-    second = replace(params.hpo, study="set-b")
 
-    # Fig. 4 fails on a full disk after the front, the trials, the run record and the candidate
-    # episodes were written: none of them moves.
+    # The selection again (its candidates resumed, not retrained): Fig. 4 fails on a full disk
+    # after the front, the trials, the run record and the candidate episodes were written anew.
+    # None of them moves (the same inodes and times, not rewritten).
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(hpo_select, "fig4_candidates", _fig4_on_a_full_disk)
         with pytest.raises(OSError) as failed:
-            H.run_hpo(params, root, second, train_and_validate=_fake_objective(calls))
+            H.run_hpo(params, root, hpo, search=False)
     assert failed.value.errno == errno.ENOSPC
     assert failed.value.filename == str(root / paths.HPO_FIG4)
     assert output_files(root, H.HPO_OUTPUTS) == before
@@ -353,7 +362,7 @@ def test_the_outputs_are_replaced_as_one_set(tmp_path: Path, mlflow_db: str,
     # Read-only reports/hpo, through the CLI: one line naming the file, before the first trial.
     problem = make_read_only(root / paths.HPO_REPORT_DIR)
     done = subprocess.run([sys.executable, "-m", "pipeline.hpo", "--root", str(root),
-                           "--study", "set-b"], cwd=REPO,
+                           "--study", hpo.study], cwd=REPO,
                           env={**os.environ, "PYTHONPATH": str(REPO)},
                           capture_output=True, text=True, check=False)
     assert done.returncode == 1, done.stderr[-2000:]
@@ -363,12 +372,12 @@ def test_the_outputs_are_replaced_as_one_set(tmp_path: Path, mlflow_db: str,
     make_read_only.restore()
 
     # Writable again: the selection of the finished study replaces every file.
-    H.run_hpo(params, root, second, search=False)
+    H.run_hpo(params, root, hpo, search=False)
     after = output_files(root, H.HPO_OUTPUTS)
     assert all(after[name][0] != before[name][0] for name in before)
-    assert json.loads((root / paths.HPO_SELECTION).read_text())["study"] == "set-b"
+    assert json.loads((root / paths.HPO_SELECTION).read_text())["study"] == hpo.study
     # A search-only worker writes its three files; the selection's keep their old versions.
-    H.run_hpo(params, root, second, select=False)
+    H.run_hpo(params, root, hpo, select=False)
     worker = output_files(root, H.HPO_OUTPUTS)
     searched = {str(p) for p in H.HPO_SEARCH_OUTPUTS}
     assert all((worker[name][0] != after[name][0]) == (name in searched) for name in after)

@@ -334,3 +334,11 @@ def test_vectors_outputs_are_replaced_as_one_set(
     after = _snapshot(tmp_path, VECTORS_OUTPUTS)
     assert all(after[name][0] != before[name][0] for name in before)
     assert hidden_entries(tmp_path) == []
+
+
+@pytest.mark.parametrize(("stage", "outputs"), [
+    ("fetch", FETCH_OUTPUTS), ("vectors", VECTORS_OUTPUTS), ("tiles", TILES_OUTPUTS)])
+def test_each_stage_stages_exactly_its_dvc_outs(stage: str, outputs: tuple[Path, ...]) -> None:
+    outs = yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"][stage]["outs"]
+    declared = {next(iter(out)) if isinstance(out, dict) else out for out in outs}
+    assert {str(p) for p in outputs} == declared
