@@ -295,14 +295,7 @@ class FleetSimulator:
                                 self.spawn)
         else:
             start = self._check_poses(poses)
-        self.env_tile[e] = tile
-        if self.env_slot[e] >= 0:
-            self.planes.release(int(self.env_slot[e]))
-        slot = self.planes.acquire(int(self.entry_source[tile]))
-        self.env_slot[e] = slot
-        self.env_k[e] = self.entry_k[tile]
-        self.env_n_target[e] = self.planes.n_target[slot]
-        self.env_n_flood[e] = self.planes.n_flood[slot]
+        self.bind_tile(e, tile)
         self.poses[e] = start
         self.poses[e, :, 2] = (start[:, 2] + math.pi) % (2 * math.pi) - math.pi
         self.cov[e] = 0
@@ -316,7 +309,7 @@ class FleetSimulator:
         self.crash[e] = kernels.CRASH_NONE
         self.last_crash[e] = kernels.CRASH_NONE
         gains = np.zeros(4, np.int64)
-        kernels.stamp_fleet(self.cov[e], self.targets[slot], self.poses[e], self.physics.half_m,
+        kernels.stamp_fleet(self.cov[e], self.targets[int(self.env_slot[e])], self.poses[e], self.physics.half_m,
                             self.res, gains, int(self.env_k[e]))
         self.counts[e] += gains
         if self.n_drones > 1:
@@ -324,6 +317,19 @@ class FleetSimulator:
             dist = np.sqrt((diff**2).sum(-1))[np.triu_indices(self.n_drones, 1)]
             self.sep_stats[e] = (dist.sum(), dist.size, dist.min())
         self._record_curves(np.array([e], np.int64))
+
+    def bind_tile(self, e: int, tile: int) -> None:
+        """Make env ``e`` play entry ``tile`` of :attr:`tiles`: its planes' slot, dihedral
+        variant and target/flood counts (the episode state itself is left as it is, so a
+        restored state can re-bind its tiles)."""
+        self.env_tile[e] = tile
+        if self.env_slot[e] >= 0:
+            self.planes.release(int(self.env_slot[e]))
+        slot = self.planes.acquire(int(self.entry_source[tile]))
+        self.env_slot[e] = slot
+        self.env_k[e] = self.entry_k[tile]
+        self.env_n_target[e] = self.planes.n_target[slot]
+        self.env_n_flood[e] = self.planes.n_flood[slot]
 
     def _check_poses(self, poses: Any) -> NDArray[np.float64]:
         arr = np.asarray(poses, dtype=np.float64)

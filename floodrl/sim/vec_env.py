@@ -194,6 +194,13 @@ class BatchedFleetVecEnv(VecEnv):
             if value.shape != target.shape:
                 raise ValueError(f"env state sim/{name}: expected shape {target.shape}, "
                                  f"got {value.shape}")
+            if name == "env_tile":
+                if value.min(initial=0) < 0 or value.max(initial=0) >= len(self.sim.tiles):
+                    raise ValueError(f"env state sim/env_tile: tile indices outside "
+                                     f"0..{len(self.sim.tiles) - 1}")
+                for e, tile in enumerate(value):  # slots, variants and counts follow the tile
+                    self.sim.bind_tile(e, int(tile))
+                continue
             target[...] = value
         returns = np.asarray(state.get("returns"))
         rngs = state.get("rngs")

@@ -8,6 +8,7 @@ from stable_baselines3.common.utils import safe_mean
 
 from floodrl.sim import FleetCoverageEnv, make_tile
 from floodrl.sim.vec_env import BatchedFleetVecEnv
+from floodrl.tile import variant
 
 
 @pytest.fixture(scope="module")
@@ -88,7 +89,12 @@ def test_sb3_monitor_style_episode_info(tiles: list) -> None:
     assert returns and np.isfinite(safe_mean(returns))
 
 
-def test_state_round_trip_continues_the_episodes_in_flight(tiles: list) -> None:
+@pytest.mark.parametrize("variants", [False, True], ids=["tiles", "dihedral_variants"])
+def test_state_round_trip_continues_the_episodes_in_flight(tiles: list, variants: bool) -> None:
+    """The restored bank plays the saved tiles (and variants: their planes' slots and turns
+    follow the tile index) and continues exactly."""
+    if variants:
+        tiles = [variant(tiles[0], 3), variant(tiles[1], 6), tiles[2], variant(tiles[2], 1)]
     n_envs, rng = 3, np.random.default_rng(1)
     source = BatchedFleetVecEnv(tiles, n_envs, seed=7)
     source.reset()
