@@ -7,7 +7,9 @@ scoring, and adds the cross-tile adaptation columns (:mod:`floodrl.experiment.re
 :func:`run_evaluate` writes the per-episode table (``reports/eval/episodes.csv``), its summary
 (``reports/metrics.json``, :func:`floodrl.experiment.stats.summarize`) and its headline
 (``reports/headline.json``, :mod:`floodrl.experiment.headline`), the paired differences
-and the decomposition of the agent's gain, and logs them to MLflow.
+and the decomposition of the agent's gain, and logs them to MLflow: the evaluate run holds the headline (also on its pipeline run) and the
+tables as artifacts, and nests one run per method (tag ``method``) whose metrics have the same keys
+for every method (:func:`method_metrics`), which MLflow's compare view lays side by side.
 """
 
 from __future__ import annotations
@@ -39,7 +41,17 @@ from floodrl.experiment.replay import add_adaptation
 from floodrl.experiment.rollout import EpisodeTable, run_episodes
 from floodrl.experiment.stage_inputs import ENV_SECTIONS, load_split, sections, tile_classes
 from floodrl.experiment.stats import mean_ci_curve, paired_differences, summarize
-from floodrl.experiment.tracking import log_artifacts, log_metrics, stage_run
+from floodrl.experiment.tracking import (
+    active_ref,
+    flatten_metrics,
+    log_artifacts,
+    log_metrics,
+    log_pipeline_metrics,
+    log_text,
+    nested_run,
+    set_tags,
+    stage_run,
+)
 from floodrl.io import staged_outputs, write_csv_atomic, write_json_atomic, write_text_atomic
 from floodrl.tile import Tile
 
@@ -136,15 +148,64 @@ def discovery_curve_frame(table: EpisodeTable, confidence: float) -> pd.DataFram
     return frame
 
 
-def _log_nested(prefix: str, nested: Mapping[str, Mapping[str, Mapping[str, Any]]]) -> None:
-    """Log ``{group: {method: {metric: {"mean", "ci95"}}}}`` as MLflow metrics
-    ``<prefix><group>/<method>/<metric>`` and ``…_ci95``."""
-    for group, methods in nested.items():
+def method_metrics(summary: Mapping[str, Mapping[str, Mapping[str, Mapping[str, Any]]]],
+                   paired: Mapping[str, Mapping[str, Mapping[str, Mapping[str, Any]]]],
+                   parts: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, float]]:
+    """The MLflow metrics of each method's run, under the same keys for every method.
+
+    Args:
+        summary: ``reports/metrics.json`` (``{group: {method: {metric: {"mean", "ci95"}}}}``).
+        paired: ``reports/eval/paired.json`` (every method minus the Lawnmower, same layout).
+        parts: ``reports/eval/decomposition.json`` (rows with ``method``, ``component``,
+            ``mean``), or empty.
+
+    Returns:
+        ``{method: {key: value}}`` with keys ``<metric>`` and ``<metric>_ci95`` over all test
+        episodes (fractions; ``crash_rate``, ``coverage``, ``discovery``, …), the same prefixed
+        ``<group>/`` for the other tile groups, ``vs_lawnmower/<metric>`` (and ``_ci95``) for
+        the paired gain over all episodes and ``decomposition/<component>``; NaN and None
+        (no samples) are left out.
+    """
+    out: dict[str, dict[str, float]] = {}
+
+    def put(method: str, key: str, value: Any) -> None:
+        if value is not None and np.isfinite(float(value)):
+            out.setdefault(method, {})[key] = float(value)
+
+    for group, methods in summary.items():
+        prefix = "" if group == "all" else f"{group}/"
         for method, metrics in methods.items():
-            log_metrics({f"{prefix}{group}/{method}/{metric}": value["mean"]
-                         for metric, value in metrics.items()})
-            log_metrics({f"{prefix}{group}/{method}/{metric}_ci95": value["ci95"]
-                         for metric, value in metrics.items()})
+            for metric, value in metrics.items():
+                put(method, f"{prefix}{metric}", value["mean"])
+                put(method, f"{prefix}{metric}_ci95", value["ci95"])
+    for method, metrics in paired.get("all", {}).items():
+        for metric, value in metrics.items():
+            put(method, f"vs_{LAWNMOWER}/{metric}", value["mean"])
+            put(method, f"vs_{LAWNMOWER}/{metric}_ci95", value["ci95"])
+    for row in parts.values():
+        put(str(row["method"]), f"decomposition/{row['component']}", row["mean"])
+    return out
+
+
+def _methods_csv(per_method: Mapping[str, Mapping[str, float]]) -> str:
+    """One row per method, one column per metric over all test episodes (mean, ``_ci95``)."""
+    columns = sorted({k for metrics in per_method.values() for k in metrics if "/" not in k})
+    frame = pd.DataFrame([{"method": m, **{k: metrics.get(k) for k in columns}}
+                          for m, metrics in per_method.items()])
+    return str(frame.to_csv(index=False, float_format=CSV_FLOAT_FORMAT))
+
+
+def _log_methods(per_method: Mapping[str, Mapping[str, float]], episodes: pd.DataFrame) -> None:
+    """One run per method nested under the active (evaluate) run, tagged ``method``, so the
+    compare view puts the methods side by side; the table as ``eval/methods.csv``."""
+    parent = active_ref()
+    if parent is None:
+        return
+    for method, metrics in per_method.items():
+        with nested_run(parent, method, {"method": method, "stage": "evaluate-method"}) as run:
+            run.log_metrics({**metrics,
+                             "n_episodes": float((episodes["method"] == method).sum())})
+    log_text(_methods_csv(per_method), "eval/methods.csv")
 
 
 def run_evaluate(params: Params, root: Path) -> dict[str, Any]:
@@ -177,8 +238,8 @@ def run_evaluate(params: Params, root: Path) -> dict[str, Any]:
                              out[paths.DISCOVERY_CURVE], float_format=CSV_FLOAT_FORMAT)
             summary = summarize(table.rows, params.evaluate.confidence)
             write_json_atomic(out[paths.METRICS], summary)
-            write_json_atomic(out[paths.HEADLINE], headline(summary, table.rows,
-                                                            params.evaluate.confidence))
+            summary_headline = headline(summary, table.rows, params.evaluate.confidence)
+            write_json_atomic(out[paths.HEADLINE], summary_headline)
             paired = paired_differences(table.rows, LAWNMOWER, params.evaluate.confidence)
             write_json_atomic(out[paths.PAIRED], paired)
             if "cross_tile_discovery" in table.rows:
@@ -187,10 +248,13 @@ def run_evaluate(params: Params, root: Path) -> dict[str, Any]:
                 write_json_atomic(out[paths.DECOMPOSITION], parts)
                 write_text_atomic(out[paths.DECOMPOSITION_MD], markdown_table(
                     parts, f"{params.data.scenario}: discovery gain over the Lawnmower"))
-                log_metrics({f"decomposition/{k}": v["mean"] for k, v in parts.items()})
-            _log_nested("paired/", paired)
-            _log_nested("", summary)
+            else:
+                parts = {}
+            log_pipeline_metrics(flatten_metrics(summary_headline))
+            if "best_baseline" in summary_headline:
+                set_tags({"best_baseline": str(summary_headline["best_baseline"]["method"])})
             log_metrics({"eval_wall_s": wall, "n_episodes": float(len(table.rows))})
+            _log_methods(method_metrics(summary, paired, parts), table.rows)
             log_artifacts([out[path] for path in (paths.METRICS, paths.HEADLINE, paths.PAIRED,
                                                   paths.EPISODES, paths.DISCOVERY_CURVE,
                                                   paths.DECOMPOSITION, paths.DECOMPOSITION_MD)],

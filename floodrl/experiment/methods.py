@@ -80,10 +80,15 @@ def agent_method(model_path: Path, params: Params, tiles: Sequence[Tile]) -> Loa
     Raises:
         ModelFileError: If the model is missing, corrupt or made for another environment.
     """
-    probe = FleetCoverageEnv(list(tiles[:1]), fleet=params.fleet, sensor=params.sensor,
-                             observation=params.observation, reward=params.reward,
-                             spawn=params.spawn, spawn_mode=params.spawn.test)
-    return load_agent(model_path, probe)
+    return load_agent(model_path, probe_env(params, tiles))
+
+
+def probe_env(params: Params, tiles: Sequence[Tile]) -> FleetCoverageEnv:
+    """An environment on the first of ``tiles`` with ``spawn.test`` (its spaces are those of
+    every environment the agent flies; its observations those of an evaluation)."""
+    return FleetCoverageEnv(list(tiles[:1]), fleet=params.fleet, sensor=params.sensor,
+                            observation=params.observation, reward=params.reward,
+                            spawn=params.spawn, spawn_mode=params.spawn.test)
 
 
 def lawnmower_factory(params: Params, map_size_m: float) -> MethodFactory:

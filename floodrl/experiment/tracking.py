@@ -1,7 +1,12 @@
 """MLflow tracking of the pipeline stages.
 
-Every stage (train, evaluate, figures, …) is one MLflow run in one experiment (``floodrl`` by
-default). A run carries the stage's parameters flattened to dotted keys (``reward.crash``), its
+The experiment (``floodrl`` by default) is created as a model-training experiment (tag
+``mlflow.experimentKind``, so the UI opens on its runs table, not the GenAI traces page) with a
+description (``mlflow.note.content``). Each pipeline run (a ``dvc repro``, ``make repro`` or
+``dvc exp run``) is one parent run (``stage = pipeline``, named after the DVC experiment) and
+every stage it runs (train, evaluate, figures, …) is one MLflow run nested under it (tag
+``mlflow.parentRunId``); see :func:`pipeline_key` for how the stages of one pipeline run find
+each other. A stage run carries the stage's parameters flattened to dotted keys (``reward.crash``), its
 curves and final metrics, its artifacts, and tags that tie it to the code and the DVC
 experiment: ``git_commit``, ``scenario``, ``stage``, ``dvc_exp_name`` and
 ``dvc_exp_baseline_rev`` (from DVC's ``DVC_EXP_NAME`` / ``DVC_EXP_BASELINE_REV`` while
@@ -39,6 +44,20 @@ log = logging.getLogger(__name__)
 
 DEFAULT_EXPERIMENT = "floodrl"
 DB_NAME = "mlflow.db"
+DESCRIPTION = (
+    "floodrl: PPO drone-fleet policies trained and evaluated on flood-damage tiles. One parent "
+    "run per pipeline run (`dvc repro` / `dvc exp run`), its stages nested under it; the "
+    "evaluate run nests one run per method (tag `method`) with the same metric keys "
+    "(`discovery`, `coverage`, `crash_rate`, … and `<metric>_ci95`): select them and Compare. "
+    "The trained agent is the registered model `floodrl-agent`.")
+# What the MLflow 3 UI reads: a model-training experiment (runs table, not GenAI traces), its
+# description.
+EXPERIMENT_TAGS = {"mlflow.experimentKind": "custom_model_development",
+                   "mlflow.note.content": DESCRIPTION}
+# A pipeline run's key, when set, overrides the one found from the DVC process (pipeline_key).
+PIPELINE_RUN_ENV = "FLOODRL_PIPELINE_RUN"
+PIPELINE_KEY_TAG = "floodrl.pipeline_key"
+PIPELINE_STAGE = "pipeline"
 ARTIFACT_DIR = "mlruns"
 # MLflow refuses parameter values over 6,000 characters; a long list is truncated instead.
 _MAX_PARAM_CHARS = 6000
@@ -76,6 +95,34 @@ def flatten_params(values: Mapping[str, Any], prefix: str = "") -> dict[str, str
     return flat
 
 
+def flatten_metrics(values: Mapping[str, Any], prefix: str = "") -> dict[str, float]:
+    """The finite numbers of nested mappings under dotted keys (text, None and NaN left out).
+
+    Args:
+        values: e.g. ``reports/headline.json``: ``{"gain": {"agent_vs_lawnmower":
+            {"discovery": 0.15}}, "best_baseline": {"method": "greedy_planner"}}``.
+        prefix: Prepended to every key.
+
+    Returns:
+        e.g. ``{"gain.agent_vs_lawnmower.discovery": 0.15}``.
+    """
+    flat: dict[str, float] = {}
+    for key, value in values.items():
+        name = f"{prefix}.{key}" if prefix else str(key)
+        if isinstance(value, Mapping):
+            flat.update(flatten_metrics(value, name))
+        elif (isinstance(value, (int, float)) and not isinstance(value, bool)
+              and math.isfinite(value)):
+            flat[name] = float(value)
+    return flat
+
+
+def set_tags(values: Mapping[str, str]) -> None:
+    """Tag the active run, if any."""
+    if mlflow.active_run() is not None:
+        mlflow.set_tags(dict(values))
+
+
 def git_commit(root: Path) -> str | None:
     """The commit ``HEAD`` points to in ``root``, or None outside a Git checkout."""
     try:
@@ -103,56 +150,242 @@ def run_tags(stage: str, scenario: str, root: Path) -> dict[str, str]:
 
 
 def _ensure_experiment(name: str, root: Path) -> str:
-    experiment = mlflow.get_experiment_by_name(name)
-    if experiment is not None:
-        return str(experiment.experiment_id)
-    location = None
-    if not os.environ.get("MLFLOW_TRACKING_URI"):
-        # Pin artifacts beside the database instead of the caller's working directory.
-        location = (Path(root).resolve() / ARTIFACT_DIR).as_uri()
+    """The id of experiment ``name``, created with :data:`EXPERIMENT_TAGS` when missing; an
+    existing experiment gets the tags it lacks (a database from before they were set)."""
+    client = MlflowClient()
+    experiment = client.get_experiment_by_name(name)
+    if experiment is None:
+        location = None
+        if not os.environ.get("MLFLOW_TRACKING_URI"):
+            # Pin artifacts beside the database instead of the caller's working directory.
+            location = (Path(root).resolve() / ARTIFACT_DIR).as_uri()
+        try:
+            return str(client.create_experiment(name, artifact_location=location,
+                                                tags=EXPERIMENT_TAGS))
+        except mlflow.exceptions.MlflowException:
+            # Another stage created it between our lookup and create.
+            experiment = client.get_experiment_by_name(name)
+            if experiment is None:
+                raise
+    for key, value in EXPERIMENT_TAGS.items():
+        if key not in experiment.tags:
+            client.set_experiment_tag(experiment.experiment_id, key, value)
+    return str(experiment.experiment_id)
+
+
+def _process(pid: int) -> tuple[int, str, list[str]] | None:
+    """``(parent pid, start time in clock ticks since boot, argv)`` of a Linux process."""
     try:
-        return str(mlflow.create_experiment(name, artifact_location=location))
-    except mlflow.exceptions.MlflowException:
-        # Another stage created it between our lookup and create.
-        experiment = mlflow.get_experiment_by_name(name)
-        if experiment is None:
-            raise
-        return str(experiment.experiment_id)
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        argv = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace").split("\0")
+    except OSError:
+        return None
+    fields = stat[stat.rindex(")") + 2:].split()  # after "pid (comm) "
+    return int(fields[1]), fields[19], [a for a in argv if a]
+
+
+def _is_dvc(argv: Sequence[str]) -> bool:
+    """Whether ``argv`` runs DVC (``dvc …``, ``python …/bin/dvc …``, ``python -m dvc …``)."""
+    return (any(Path(a).name == "dvc" for a in argv[:2])
+            or any(argv[i:i + 2] == ["-m", "dvc"] for i in range(min(len(argv), 3))))
+
+
+def _dvc_process() -> str | None:
+    """``<boot id>:<pid>:<start ticks>`` of the nearest DVC process above this one, or None
+    (no DVC above, or no ``/proc``)."""
+    pid = os.getppid()
+    for _ in range(16):
+        info = _process(pid)
+        if info is None or pid <= 1:
+            return None
+        parent, started, argv = info
+        if _is_dvc(argv):
+            try:
+                boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+            except OSError:
+                boot = "boot"
+            return f"{boot}:{pid}:{started}"
+        pid = parent
+    return None
+
+
+def pipeline_key() -> str | None:
+    """The key shared by the stages of one pipeline run, or None outside a pipeline.
+
+    DVC runs a pipeline's stages one after the other as child processes of one ``dvc``
+    process (``dvc repro``, ``dvc exp run``, or the ``dvc exp exec-run`` of a queued or
+    ``--temp`` experiment), and gives them no id of that run: ``DVC_EXP_NAME`` exists only under
+    ``dvc exp run`` (and repeats with ``-f``), and the first stage (``params``) is skipped when
+    cached, so it cannot hand an id on. The key is that DVC process (boot id, pid, start
+    time), unique per run. ``$FLOODRL_PIPELINE_RUN`` overrides it (stages run by hand, a
+    scheduler); a stage run outside any of these (``python -m pipeline.train``, tests) has no
+    parent.
+    """
+    return os.environ.get(PIPELINE_RUN_ENV) or _dvc_process()
+
+
+def _pipeline_run(client: MlflowClient, experiment_id: str, key: str,
+                  tags: Mapping[str, str]) -> str:
+    """The id of the pipeline run keyed ``key``, created (named after the DVC experiment or
+    the time) by the first stage; of two created at once the older is kept."""
+    query = f"tags.`{PIPELINE_KEY_TAG}` = '{key}'"
+
+    def found() -> list[Any]:
+        return list(client.search_runs([experiment_id], query, max_results=10,
+                                       order_by=["attributes.start_time ASC"]))
+
+    runs = found()
+    if runs:
+        return str(runs[0].info.run_id)
+    name = os.environ.get("DVC_EXP_NAME") or time.strftime("repro %Y-%m-%d %H:%M:%S")
+    shared = {k: v for k, v in tags.items() if k != "stage"}
+    mine = client.create_run(experiment_id, run_name=name, tags={
+        **shared, "stage": PIPELINE_STAGE, PIPELINE_KEY_TAG: key}).info.run_id
+    winner = str(found()[0].info.run_id)
+    if winner != mine:
+        client.delete_run(mine)
+    return winner
+
+
+def _log_new_params(client: MlflowClient, run_id: str, values: Mapping[str, str]) -> None:
+    """Log the ``values`` the run ``run_id`` lacks (the pipeline run gathers every stage's)."""
+    have = client.get_run(run_id).data.params
+    new = [mlflow.entities.Param(k, v) for k, v in values.items() if k not in have]
+    for start in range(0, len(new), 100):  # MLflow's batch limit
+        client.log_batch(run_id, params=new[start:start + 100])
 
 
 @contextlib.contextmanager
 def stage_run(stage: str, params: Mapping[str, Any], root: Path, scenario: str,
               record: Path | None = None,
               experiment: str | None = None) -> Iterator[mlflow.ActiveRun]:
-    """Open the MLflow run of one stage.
+    """Open the MLflow run of one stage, nested under its pipeline run when there is one.
 
     Args:
         stage: Stage name (``train``, ``evaluate``, ``figures``); also the run name.
-        params: The sections the stage reads, as nested mappings; logged flattened.
+        params: The sections the stage reads, as nested mappings; logged flattened, on the
+            pipeline run too.
         root: Repository root (where ``mlflow.db`` lives by default).
         scenario: ``data.scenario``, logged as a tag.
-        record: Where to write ``{"stage", "run_id", "experiment_id", "tracking_uri"}`` once the
-            run has ended successfully.
+        record: Where to write ``{"stage", "run_id", "parent_run_id", "experiment_id",
+            "experiment", "tracking_uri"}`` once the run has ended successfully.
         experiment: Experiment name; ``$MLFLOW_EXPERIMENT_NAME`` or ``floodrl`` by default.
 
     Yields:
-        The active run.
+        The active run. The pipeline run (:func:`pipeline_key`) is marked running meanwhile,
+        finished after it and failed if the stage fails.
     """
     mlflow.set_tracking_uri(tracking_uri(root))
     name = experiment or os.environ.get("MLFLOW_EXPERIMENT_NAME") or DEFAULT_EXPERIMENT
     experiment_id = _ensure_experiment(name, root)
-    with mlflow.start_run(experiment_id=experiment_id, run_name=stage,
-                          tags=run_tags(stage, scenario, root)) as run:
-        mlflow.log_params(flatten_params(params))
-        yield run
+    client = MlflowClient()
+    tags = run_tags(stage, scenario, root)
+    key = pipeline_key()
+    parent = _pipeline_run(client, experiment_id, key, tags) if key else None
+    flat = flatten_params(params)
+    if parent is not None:
+        client.update_run(parent, status="RUNNING")
+        _log_new_params(client, parent, flat)
+    status = "FAILED"
+    try:
+        with mlflow.start_run(experiment_id=experiment_id, run_name=stage, tags=tags,
+                              parent_run_id=parent) as run:
+            mlflow.log_params(flat)
+            yield run
+        status = "FINISHED"
+    finally:
+        if parent is not None:
+            client.set_terminated(parent, status=status)
     if record is not None:
         write_json_atomic(record, {
             "stage": stage,
             "run_id": run.info.run_id,
+            "parent_run_id": parent,
             "experiment_id": experiment_id,
             "experiment": name,
             "tracking_uri": redact_uri(tracking_uri(root)),
         })
+
+
+def log_pipeline_metrics(values: Mapping[str, float]) -> None:
+    """Log finite ``values`` to the active run and to its pipeline run, if it has one (the
+    headline, so the runs table compares pipeline runs)."""
+    run = mlflow.active_run()
+    if run is None:
+        return
+    log_metrics(values)
+    parent = run.data.tags.get("mlflow.parentRunId")
+    if parent is not None and (MlflowClient().get_run(parent).data.tags.get("stage")
+                               == PIPELINE_STAGE):
+        log_to_run(parent, values, [], "")
+
+
+def active_ref() -> RunRef | None:
+    """The active run as a :class:`RunRef` (to nest runs under it), or None."""
+    run = mlflow.active_run()
+    return None if run is None else RunRef(run.info.run_id, run.info.experiment_id)
+
+
+def log_history(rows: Sequence[Mapping[str, float]], prefix: str,
+                step_key: str = "step") -> None:
+    """Log each row of a history as ``<prefix><key>`` metrics at ``row[step_key]``.
+
+    Args:
+        rows: e.g. validation rows ``{"step": 2048.0, "discovery": 0.4, …}``.
+        prefix: e.g. ``val/``.
+        step_key: The row key holding the step (an integer count, not logged as a metric).
+    """
+    for row in rows:
+        log_metrics({f"{prefix}{k}": v for k, v in row.items() if k != step_key},
+                    step=int(row[step_key]))
+
+
+def log_text(text: str, artifact_file: str) -> None:
+    """Attach ``text`` as the artifact ``artifact_file`` (e.g. a CSV table) to the active run."""
+    if mlflow.active_run() is not None:
+        mlflow.log_text(text, artifact_file)
+
+
+def log_pyfunc_model(name: str, data_path: Path, loader_module: str,
+                     input_example: Mapping[str, Any], output_example: Any,
+                     registered_name: str, pip_requirements: Sequence[str],
+                     tags: Mapping[str, str]) -> str:
+    """Log a folder as an MLflow ``pyfunc`` model of the active run and register it.
+
+    The model is MLflow's loader-module flavour: ``mlflow.pyfunc.load_model`` calls
+    ``<loader_module>._load_pyfunc(<copy of data_path>)``; nothing is pickled.
+
+    Args:
+        name: The model's name in the run (``agent``).
+        data_path: Folder copied into the model (weights and what the loader needs).
+        loader_module: Importable module with ``_load_pyfunc(path)``.
+        input_example: One model input (a dict of arrays); the signature is inferred from it
+            and ``output_example``.
+        output_example: The model's output on ``input_example``.
+        registered_name: Name in the model registry (a new version per call).
+        pip_requirements: The model's requirements (given, so MLflow need not infer them by
+            loading the model in a subprocess).
+        tags: Tags of the logged model and the registered version.
+
+    Returns:
+        The model URI of the new version, ``models:/<registered_name>/<version>``.
+    """
+    signature = mlflow.models.infer_signature(dict(input_example), output_example)
+    info = mlflow.pyfunc.log_model(
+        name=name, loader_module=loader_module, data_path=str(data_path),
+        signature=signature, input_example=dict(input_example),
+        pip_requirements=list(pip_requirements), registered_model_name=registered_name,
+        tags=dict(tags))
+    version = info.registered_model_version
+    client = MlflowClient()
+    for key, value in tags.items():
+        client.set_model_version_tag(registered_name, str(version), key, value)
+    if not client.get_registered_model(registered_name).description:
+        client.update_registered_model(registered_name, description=(
+            "The floodrl fleet policy (PPO) kept on validation by the train stage. Input: "
+            "a batch of observations {image: uint8 (B, C*N, P, P), vector: float32 (B, 4N)}; "
+            "output: actions int64 (B, N), 0/1/2 = left/straight/right per drone."))
+    return f"models:/{registered_name}/{version}"
 
 
 def redact_uri(uri: str) -> str:

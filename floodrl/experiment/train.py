@@ -64,9 +64,11 @@ from floodrl.experiment.imitation import clone_behaviour, collect_demonstrations
 from floodrl.experiment.methods import imitation_teacher, lawnmower_factory
 from floodrl.experiment.prior_channels import attach_prior, fit_prior, uses_context
 from floodrl.experiment.rollout import Predictor
+from floodrl.experiment.served_agent import log_agent_model
 from floodrl.experiment.tracking import (
     MlflowWriter,
     log_artifacts,
+    log_history,
     log_metrics,
     log_params,
     stage_run,
@@ -372,7 +374,8 @@ def run_train(params: Params, root: Path) -> dict[str, Any]:
     Writes ``models/agent.zip``, ``models/prior.skops`` (the damage prior of the context
     channels and the teacher, fitted on the training tiles), ``reports/train/history.csv``
     (one row per validation),
-    ``reports/train/metrics.json`` and ``reports/mlflow/train.json``; checkpoints live in
+    ``reports/train/metrics.json`` and ``reports/mlflow/train.json``, and registers the agent as
+    the MLflow model ``floodrl-agent`` (:mod:`floodrl.experiment.served_agent`); checkpoints live in
     ``models/checkpoints`` (a DVC output with ``persist: true``, so a re-run after a kill
     resumes).
     """
@@ -414,6 +417,13 @@ def run_train(params: Params, root: Path) -> dict[str, Any]:
             log_metrics({"train_wall_s": result.wall_s, "train_steps_per_s": result.steps_per_s,
                          "best_step": result.best["step"],
                          **{f"best_val/{k}": v for k, v in best.items()}})
-            log_artifacts([out[paths.MODEL], out[paths.PRIOR]], "model")
+            # Validation rows of the runs this one resumed were logged to those runs: here too,
+            # so this run's val/ curves are whole; the Lawnmower's line reaches the last step.
+            log_history([r for r in result.history if r["step"] <= result.resumed_from], "val/")
+            if result.baseline and result.history:
+                log_history([{**result.baseline, "step": result.history[-1]["step"]}],
+                            "val_lawnmower/")
+            log_agent_model(out[paths.MODEL], params, val_tiles, root)
+            log_artifacts([out[paths.PRIOR]], "model")
             log_artifacts([out[paths.TRAIN_HISTORY], out[paths.TRAIN_METRICS]], "train")
     return metrics
