@@ -454,9 +454,11 @@ class TrackedRun:
 
 @contextlib.contextmanager
 def nested_run(parent: RunRef, run_name: str, tags: Mapping[str, str]) -> Iterator[TrackedRun]:
-    """Open a run nested under ``parent`` (tag ``mlflow.parentRunId``) as the active run."""
+    """Open a run nested under ``parent`` (tag ``mlflow.parentRunId``) as the active run;
+    ``parent`` is either not open in this process or the active run."""
     with mlflow.start_run(experiment_id=parent.experiment_id, run_name=run_name,
-                          parent_run_id=parent.run_id, tags=dict(tags)) as run:
+                          parent_run_id=parent.run_id, tags=dict(tags),
+                          nested=mlflow.active_run() is not None) as run:
         yield TrackedRun(run.info.run_id)
 
 
