@@ -147,6 +147,7 @@ stages:
       - floodrl/experiment/prior_model.py
       - floodrl/experiment/resume.py
       - floodrl/experiment/rollout.py
+      - floodrl/experiment/served_agent.py
       - floodrl/experiment/stage_inputs.py
       - floodrl/experiment/stats.py
       - floodrl/experiment/tracking.py

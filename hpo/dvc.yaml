@@ -36,6 +36,7 @@ stages:
       - floodrl/experiment/replay.py
       - floodrl/experiment/resume.py
       - floodrl/experiment/rollout.py
+      - floodrl/experiment/served_agent.py
       - floodrl/experiment/stage_inputs.py
       - floodrl/experiment/stats.py
       - floodrl/experiment/tracking.py

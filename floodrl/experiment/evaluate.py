@@ -7,9 +7,10 @@ scoring, and adds the cross-tile adaptation columns (:mod:`floodrl.experiment.re
 :func:`run_evaluate` writes the per-episode table (``reports/eval/episodes.csv``), its summary
 (``reports/metrics.json``, :func:`floodrl.experiment.stats.summarize`) and its headline
 (``reports/headline.json``, :mod:`floodrl.experiment.headline`), the paired differences
-and the decomposition of the agent's gain, and logs them to MLflow: the evaluate run holds the headline (also on its pipeline run) and the
-tables as artifacts, and nests one run per method (tag ``method``) whose metrics have the same keys
-for every method (:func:`method_metrics`), which MLflow's compare view lays side by side.
+and the decomposition of the agent's gain, and logs them to MLflow: the evaluate run holds the
+headline (also on its pipeline run) and the tables as artifacts, and nests one run per method
+(tag ``method``) whose metrics have the same keys for every method (:func:`method_metrics`),
+which MLflow's compare view lays side by side.
 """
 
 from __future__ import annotations
@@ -163,7 +164,8 @@ def method_metrics(summary: Mapping[str, Mapping[str, Mapping[str, Mapping[str, 
         ``{method: {key: value}}`` with keys ``<metric>`` and ``<metric>_ci95`` over all test
         episodes (fractions; ``crash_rate``, ``coverage``, ``discovery``, …), the same prefixed
         ``<group>/`` for the other tile groups, ``vs_lawnmower/<metric>`` (and ``_ci95``) for
-        the paired gain over all episodes and ``decomposition/<component>``; NaN and None
+        the paired gain over all episodes and ``decomposition/<component>`` (and ``_ci95``,
+        over episodes); NaN and None
         (no samples) are left out.
     """
     out: dict[str, dict[str, float]] = {}
@@ -184,6 +186,7 @@ def method_metrics(summary: Mapping[str, Mapping[str, Mapping[str, Mapping[str, 
             put(method, f"vs_{LAWNMOWER}/{metric}_ci95", value["ci95"])
     for row in parts.values():
         put(str(row["method"]), f"decomposition/{row['component']}", row["mean"])
+        put(str(row["method"]), f"decomposition/{row['component']}_ci95", row["ci95_episode"])
     return out
 
 

@@ -24,6 +24,7 @@ from floodrl.experiment.figures import run_figures
 from floodrl.experiment.rollout import ModelFileError
 from floodrl.experiment.stats import GROUPS
 from floodrl.experiment.stats import METRICS as METRIC_NAMES
+from floodrl.experiment.tracking import PIPELINE_RUN_ENV, flatten_metrics
 from floodrl.experiment.train import run_train
 from floodrl.geo.tiles import TileSet, TileSetError, index_frame, write_tile_index, write_zarr
 from floodrl.policy import FleetPolicy, policy_kwargs
@@ -88,6 +89,7 @@ def repo(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_stages_end_to_end(repo: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     uri = f"sqlite:///{repo / 'mlflow.db'}"
     monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    monkeypatch.setenv(PIPELINE_RUN_ENV, "end-to-end")
     params = tiny_params()
     with pytest.raises(ModelFileError, match="model file not found"):
         run_evaluate(params, repo)
@@ -125,11 +127,38 @@ def test_stages_end_to_end(repo: Path, monkeypatch: pytest.MonkeyPatch) -> None:
         run = client.get_run(record["run_id"])
         assert run.data.tags["stage"] == stage and run.info.status == "FINISHED"
         assert run.data.params["fleet.n_drones"] == "3"
+    parents = {json.loads((repo / "reports" / "mlflow" / f"{stage}.json").read_text())[
+        "parent_run_id"] for stage in ("train", "evaluate", "figures")}
+    assert len(parents) == 1 and client.get_run(parents.pop()).info.status == "FINISHED"
     evaluate_run = client.get_run(
         json.loads((repo / "reports" / "mlflow" / "evaluate.json").read_text())["run_id"])
-    assert "all/agent/discovery" in evaluate_run.data.metrics
+    # The evaluate run: the headline (and two figures of the stage); the tables as artifacts.
+    assert set(evaluate_run.data.metrics) - {"eval_wall_s", "n_episodes"} == set(
+        flatten_metrics(headline))
     artifacts = {a.path for a in client.list_artifacts(evaluate_run.info.run_id, "eval")}
-    assert "eval/metrics.json" in artifacts
+    assert {"eval/metrics.json", "eval/methods.csv"} <= artifacts
+    # One run per method under it, every one with the same metric keys.
+    methods = client.search_runs(
+        [evaluate_run.info.experiment_id],
+        f"tags.`mlflow.parentRunId` = '{evaluate_run.info.run_id}'")
+    by_method = {r.data.tags["method"]: r.data.metrics for r in methods}
+    assert set(by_method) == set(saved["all"])
+    for method, metrics in by_method.items():
+        assert metrics["coverage"] == saved["all"][method]["coverage"]["mean"]
+        assert {"discovery", "discovery_ci95", "crash_rate", "important/discovery",
+                "n_episodes"} <= set(metrics), method
+    assert metrics["n_episodes"] == 2 * 2
+    assert "vs_lawnmower/discovery" in by_method["agent"]
+    assert "decomposition/gain" in by_method["agent"]  # path_fit: NaN on so few tiles
+    # Validation as curves, the agent as a registered model.
+    train_run = json.loads((repo / "reports" / "mlflow" / "train.json").read_text())["run_id"]
+    history = client.get_metric_history(train_run, "val/discovery")
+    assert [m.step for m in history] == pd.read_csv(repo / paths.TRAIN_HISTORY)["step"].tolist()
+    version = client.get_latest_versions("floodrl-agent")[0]
+    assert version.run_id == train_run
+    model = mlflow.pyfunc.load_model("models:/floodrl-agent/latest")
+    observation = model.input_example
+    assert model.predict(observation).shape == (1, params.fleet.n_drones)
 
 
 def test_a_store_of_another_grid_is_refused(repo: Path) -> None:
