@@ -18,7 +18,7 @@ repro: $(STAMP)
 	PATH="$(abspath $(BIN)):$$PATH" $(BIN)/dvc repro
 
 lint: $(STAMP)
-	$(BIN)/ruff check floodrl pipeline tests benchmarks
+	$(BIN)/ruff check floodrl pipeline tests benchmarks scripts
 	$(BIN)/mypy floodrl
 
 test: lint

@@ -8,8 +8,7 @@ every stage it runs (train, evaluate, figures, …) is one MLflow run nested und
 ``mlflow.parentRunId``); see :func:`pipeline_key` for how the stages of one pipeline run find
 each other. A stage run carries the stage's parameters flattened to dotted keys
 (``reward.crash``), its curves and final metrics, its artifacts, and tags that tie it to the
-code and the DVC
-experiment: ``git_commit``, ``scenario``, ``stage``, ``dvc_exp_name`` and
+code and the DVC experiment: ``git_commit``, ``scenario``, ``stage``, ``dvc_exp_name`` and
 ``dvc_exp_baseline_rev`` (from DVC's ``DVC_EXP_NAME`` / ``DVC_EXP_BASELINE_REV`` while
 ``dvc exp run`` runs). Each stage writes its run id to a small JSON file that DVC keeps uncached,
 so a DVC experiment points to its MLflow runs.
