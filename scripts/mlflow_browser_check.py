@@ -177,7 +177,7 @@ def check(db: Path, out: Path, chromium: str, chromedriver: str) -> dict[str, An
             driver.save_screenshot(str(out / "mlflow_runs.png"))
             ids = json.dumps([r["info"]["run_id"] for r in methods])
             query = urllib.parse.urlencode({"runs": ids, "experiments": json.dumps(
-                [experiment_id])})
+                [experiment_id]), "workflowType": "machine_learning"})
             driver.get(f"{base}/#/compare-runs?{query}")
             _wait_for(driver, [*names, *METRICS], "method comparison")
             time.sleep(2.0)
