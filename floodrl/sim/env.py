@@ -309,8 +309,8 @@ class FleetSimulator:
         self.crash[e] = kernels.CRASH_NONE
         self.last_crash[e] = kernels.CRASH_NONE
         gains = np.zeros(4, np.int64)
-        kernels.stamp_fleet(self.cov[e], self.targets[int(self.env_slot[e])], self.poses[e], self.physics.half_m,
-                            self.res, gains, int(self.env_k[e]))
+        kernels.stamp_fleet(self.cov[e], self.targets[int(self.env_slot[e])], self.poses[e],
+                            self.physics.half_m, self.res, gains, int(self.env_k[e]))
         self.counts[e] += gains
         if self.n_drones > 1:
             diff = self.poses[e, :, None, :2] - self.poses[e, None, :, :2]
