@@ -141,6 +141,7 @@ stages:
       - floodrl/experiment/__init__.py
       - floodrl/experiment/augment.py
       - floodrl/experiment/callbacks.py
+      - floodrl/experiment/expert_iteration.py
       - floodrl/experiment/imitation.py
       - floodrl/experiment/methods.py
       - floodrl/experiment/prior_channels.py
@@ -199,6 +200,7 @@ stages:
       - baselines.greedy
     outs:
       - models/agent.zip
+      - models/clone.zip           # the policy at step 0 (the clone), flown as method "clone"
       - models/prior.skops         # the damage prior of the context channels (train tiles only)
       - models/checkpoints:
           persist: true            # a re-run after a kill resumes from here (fingerprinted)
@@ -252,6 +254,7 @@ stages:
       - pipeline/evaluate.py
       - data/params.ok
       - models/agent.zip
+      - models/clone.zip
       - models/prior.skops
       - data/tiles/train.zarr
       - data/tiles/val.zarr
@@ -268,6 +271,7 @@ stages:
       - spawn
       - evaluate
       - baselines
+      - train.imitation
     outs:
       - models/baselines
       - reports/eval/episodes.csv:
@@ -332,11 +336,13 @@ stages:
       - pipeline/figures.py
       - data/params.ok
       - models/agent.zip
+      - models/clone.zip
       - models/prior.skops
       - models/baselines
       - data/tiles/test.zarr
       - reports/eval/episodes.csv
       - reports/eval/discovery_curve.csv
+      - reports/train/metrics.json
     params:
       - data.scenario
       - grid.tile_size_m

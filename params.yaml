@@ -140,6 +140,11 @@ train:
   dagger_rounds: 3               # DAgger: the clone flies, the planner labels, clone again
   dagger_episodes: 80            # clone episodes per DAgger round
   dagger_epochs: 4               # passes after each round, on from the clone (null = imitation_epochs)
+  exit_iterations: 0             # expert iteration after the clone: best of the teacher and
+  exit_starts: 96                #   exit_samples sampled flights of the policy from each of
+  exit_samples: 6                #   exit_starts training starts, distilled (exit_epochs passes
+  exit_epochs: 3                 #   at exit_lr); each round validated (0 = none)
+  exit_lr: 0.0003
   torch_threads: 0               # 0 = one per core (OpenMP waits passively, see floodrl.experiment)
   device: auto                   # auto (CUDA when present) | cpu | cuda
   eval_every_steps: 20000        # validation on the val tiles (test spawn); best model kept

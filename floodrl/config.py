@@ -632,6 +632,13 @@ class Train:
         dagger_episodes: Episodes flown by the clone per DAgger round.
         dagger_epochs: Passes over all demonstrations after each DAgger round (the fit goes on
             from the clone's weights); None = ``imitation_epochs``.
+        exit_iterations: Expert-iteration rounds after the clone
+            (:mod:`floodrl.experiment.expert_iteration`), each validated like a PPO step
+            (0 = none). Their decisions count towards ``total_timesteps``.
+        exit_starts: Training starts searched per round.
+        exit_samples: Sampled flights of the policy per start (beside one of the teacher).
+        exit_epochs: Passes over a round's kept flights.
+        exit_lr: Adam step size of those passes.
         critic_warmup_steps: PPO decisions during which only the value head learns (the
             policy and the shared feature extractor frozen), so that the first updates of a
             cloned policy do not follow the advantages of an untrained critic.
@@ -664,6 +671,11 @@ class Train:
     dagger_rounds: NonNegativeInt = 0
     dagger_episodes: PositiveInt = 120
     dagger_epochs: PositiveInt | None = None
+    exit_iterations: NonNegativeInt = 0
+    exit_starts: PositiveInt = 96
+    exit_samples: PositiveInt = 6
+    exit_epochs: PositiveInt = 3
+    exit_lr: PositiveFloat = 3e-4
     critic_warmup_steps: NonNegativeInt = 0
     torch_threads: NonNegativeInt = 0
     device: Device = "auto"

@@ -27,6 +27,8 @@ FIG1_TILE = Path("reports/figures/fig1_tile.png")
 # train → evaluate → figures
 MODELS_DIR = Path("models")
 MODEL = MODELS_DIR / "agent.zip"
+# The policy at step 0 of training: the clone of train.imitation (or the untrained start).
+CLONE = MODELS_DIR / "clone.zip"
 PRIOR = MODELS_DIR / "prior.skops"  # skops, not a pickle (PriorModel.save)
 CHECKPOINTS = MODELS_DIR / "checkpoints"
 BASELINES_DIR = MODELS_DIR / "baselines"

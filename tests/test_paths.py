@@ -80,7 +80,8 @@ def test_the_stages_write_where_dvc_yaml_says() -> None:
     spec = yaml.safe_load((REPO / "dvc.yaml").read_text())
     outs = {name: set(_entries(stage.get("outs", [])))
             for name, stage in spec["stages"].items()}
-    assert {paths.MODEL.as_posix(), paths.PRIOR.as_posix(), paths.CHECKPOINTS.as_posix(),
+    assert {paths.MODEL.as_posix(), paths.CLONE.as_posix(), paths.PRIOR.as_posix(),
+            paths.CHECKPOINTS.as_posix(),
             paths.TRAIN_HISTORY.as_posix(), paths.TRAIN_METRICS.as_posix(),
             paths.run_record("train").as_posix()} == outs["train"]
     assert {paths.BASELINES_DIR.as_posix(), paths.EPISODES.as_posix(), paths.CURVES.as_posix(),

@@ -46,6 +46,8 @@ from floodrl.tile import Tile
 STATE_FILE = "state.json"
 MODEL_FILE = "model.zip"
 BEST_FILE = "best_model.zip"
+# The policy at step 0 (the clone of train.imitation, or the untrained start).
+START_FILE = "start_model.zip"
 RESUME_FILE = resume.RESUME_FILE
 # The last rollout observations (16 × 110 KB, twice with VecNormalize) would triple a model
 # file (and are pickled there): they go to resume.npz, compressed, instead.

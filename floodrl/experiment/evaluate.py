@@ -31,6 +31,7 @@ from floodrl.experiment.decomposition import decompose, markdown_table
 from floodrl.experiment.headline import headline
 from floodrl.experiment.methods import (
     AGENT,
+    CLONE,
     LAWNMOWER,
     agent_method,
     baseline_methods,
@@ -69,7 +70,8 @@ def evaluate_methods(params: Params, root: Path, tiles: Sequence[Tile],
                      seeds: Sequence[int] | None = None,
                      fit_baselines_now: bool = True,
                      baselines_dir: Path | None = None) -> EpisodeTable:
-    """The agent (``models/agent.zip``), the Lawnmower and the ``baselines.methods`` on
+    """The agent (``models/agent.zip``), its cloned start (``models/clone.zip``, when
+    ``train.imitation`` clones a planner), the Lawnmower and the ``baselines.methods`` on
     ``tiles``, all in the same env instances.
 
     Args:
@@ -97,6 +99,9 @@ def evaluate_methods(params: Params, root: Path, tiles: Sequence[Tile],
         AGENT: agent,
         LAWNMOWER: lawnmower_factory(params, tiles[0].size_m[1]),
     }
+    if params.train.imitation != "none" and (root / paths.CLONE).is_file():
+        # The agent's start, so that what training after the clone added can be measured.
+        methods[CLONE] = agent_method(root / paths.CLONE, params, tiles)
     if params.baselines.methods:
         if fit_baselines_now:
             # Fitted on the training tiles only; validation tiles only score the prior.

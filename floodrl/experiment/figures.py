@@ -9,6 +9,7 @@ are involved.
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -26,7 +27,7 @@ from numpy.typing import NDArray
 from floodrl import paths
 from floodrl.config import Params
 from floodrl.experiment.evaluate import evaluate_methods
-from floodrl.experiment.methods import AGENT, LAWNMOWER, agent_method
+from floodrl.experiment.methods import AGENT, CLONE, LAWNMOWER, agent_method
 from floodrl.experiment.prior_channels import context_tiles
 from floodrl.experiment.stage_inputs import ENV_SECTIONS, load_split, sections
 from floodrl.experiment.stats import summarize
@@ -35,8 +36,20 @@ from floodrl.io import atomic_path, staged_outputs
 from floodrl.sim.env import FleetCoverageEnv, layer_window_m
 from floodrl.tile import Tile
 
-METHOD_COLORS = {AGENT: "tab:blue", LAWNMOWER: "tab:red"}
-METHOD_LABELS = {AGENT: "RL agent (PPO)", LAWNMOWER: "Lawnmower"}
+METHOD_COLORS = {AGENT: "tab:blue", CLONE: "tab:cyan", LAWNMOWER: "tab:red"}
+# The agent's label says what made it (reports/train/metrics.json "agent_label", see
+# method_labels); "agent" when that file is absent.
+METHOD_LABELS = {AGENT: "agent", CLONE: "clone (step 0)", LAWNMOWER: "Lawnmower"}
+
+
+def method_labels(train_metrics: Path) -> dict[str, str]:
+    """Legend labels, the agent's from the train stage's metrics (e.g. ``clone + ExIt``)."""
+    labels = dict(METHOD_LABELS)
+    if train_metrics.is_file():
+        label = json.loads(train_metrics.read_text()).get("agent_label")
+        if isinstance(label, str) and label:
+            labels[AGENT] = f"agent ({label})"
+    return labels
 DRONE_COLORS = ("white", "gold", "red")
 DAMAGE_CMAP = ListedColormap(["#00000000", "#ffd08a", "#ff8c00", "#b33c00"])
 
@@ -199,7 +212,8 @@ def fig3_spawns(tile: Tile, params: Params, n_samples: int, path: Path, dpi: int
 
 def fig4_discovery_vs_coverage(episodes: pd.DataFrame, confidence: float, path: Path,
                                dpi: int = 110,
-                               chosen: str = AGENT) -> Path:
+                               chosen: str = AGENT,
+                               labels: Mapping[str, str] = METHOD_LABELS) -> Path:
     """Fig. 4: mean discovery vs mean coverage per method on the test tiles, 95 % intervals.
 
     Later baselines and HPO candidates appear as further methods of the episode table.
@@ -213,7 +227,7 @@ def fig4_discovery_vs_coverage(episodes: pd.DataFrame, confidence: float, path: 
         marker = "s" if method == chosen else ("o" if method == LAWNMOWER else "^")
         ax.errorbar(100 * cov["mean"], 100 * disc["mean"], xerr=100 * np.nan_to_num(cov["ci95"]),
                     yerr=100 * np.nan_to_num(disc["ci95"]), fmt=marker, color=color,
-                    markersize=9, capsize=4, label=METHOD_LABELS.get(method, method))
+                    markersize=9, capsize=4, label=labels.get(method, method))
     ax.set_xlabel("mean coverage (%)")
     ax.set_ylabel("mean discovery rate (%)")
     ax.set_title(f"Test tiles: discovery vs coverage ({100 * confidence:.0f} % intervals)")
@@ -222,7 +236,8 @@ def fig4_discovery_vs_coverage(episodes: pd.DataFrame, confidence: float, path: 
     return save_figure(fig, path, dpi)
 
 
-def fig5_time_to_discovery(curves: pd.DataFrame, path: Path, dpi: int = 110) -> Path:
+def fig5_time_to_discovery(curves: pd.DataFrame, path: Path, dpi: int = 110,
+                           labels: Mapping[str, str] = METHOD_LABELS) -> Path:
     """Fig. 5: mean discovery over mission time per method with its confidence band."""
     fig = Figure(figsize=(7.2, 4.6))
     ax = fig.subplots()
@@ -231,7 +246,7 @@ def fig5_time_to_discovery(curves: pd.DataFrame, path: Path, dpi: int = 110) -> 
     for i, method in enumerate(methods):
         color = METHOD_COLORS.get(method, colormaps["tab10"](i + 2))
         ax.plot(curves["t_s"], 100 * curves[method], color=color,
-                label=METHOD_LABELS.get(method, method))
+                label=labels.get(method, method))
         ax.fill_between(curves["t_s"], 100 * curves[f"{method}_lo"],
                         100 * curves[f"{method}_hi"], color=color, alpha=0.2)
     ax.set_xlabel("mission time (s)")
@@ -243,7 +258,8 @@ def fig5_time_to_discovery(curves: pd.DataFrame, path: Path, dpi: int = 110) -> 
 
 
 def fig6_trajectories(tile: Tile, trajectories: Mapping[str, NDArray[np.float64]],
-                      path: Path, dpi: int = 110) -> Path:
+                      path: Path, dpi: int = 110,
+                      labels: Mapping[str, str] = METHOD_LABELS) -> Path:
     """Fig. 6: the fleet's paths of each method on the same tile and spawn.
 
     Background: terrain (grey), flood water (blue), damaged buildings (orange). Drone 3 is red.
@@ -263,7 +279,7 @@ def fig6_trajectories(tile: Tile, trajectories: Mapping[str, NDArray[np.float64]
                     label=f"drone {d + 1}")
             ax.scatter(traj[0, d, 0], traj[0, d, 1], color=color, marker="o", s=30,
                        edgecolors="black", zorder=3)
-        ax.set_title(METHOD_LABELS.get(method, method))
+        ax.set_title(labels.get(method, method))
         ax.legend(loc="lower right", fontsize=8, facecolor="lightgray")
     fig.suptitle(f"Trajectories on tile {tile.tile_id} (flood blue, damage orange)")
     return save_figure(fig, path, dpi)
@@ -323,14 +339,16 @@ def run_figures(params: Params, root: Path) -> dict[str, str]:
             fig1_layers(tile, out["fig1"], dpi)
             fig2_observation(tile, params, seed, out["fig2"], dpi)
             fig3_spawns(tile, params, params.figures.n_spawn_samples, out["fig3"], dpi)
-            fig4_discovery_vs_coverage(rows, params.evaluate.confidence, out["fig4"], dpi)
-            fig5_time_to_discovery(curves, out["fig5"], dpi)
+            labels = method_labels(root / paths.TRAIN_METRICS)
+            fig4_discovery_vs_coverage(rows, params.evaluate.confidence, out["fig4"], dpi,
+                                       labels=labels)
+            fig5_time_to_discovery(curves, out["fig5"], dpi, labels=labels)
             methods = [LAWNMOWER, AGENT] + sorted(
                 {m for m, _, _ in table.trajectories} - {LAWNMOWER, AGENT})
             fig6_trajectories(tile, {m: table.trajectories[(m, tile.tile_id, seed)]
                                      for m in methods
                                      if (m, tile.tile_id, seed) in table.trajectories},
-                              out["fig6"], dpi)
+                              out["fig6"], dpi, labels=labels)
             episode_gif(tile, agent_method(root / paths.MODEL, params, [tile]), params,
                         seed, out["gif"],
                         params.figures.gif_fps, params.figures.gif_every)

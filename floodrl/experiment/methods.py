@@ -7,7 +7,8 @@ and, for the prior-based ones, the tiles the bank plays). Training (the Lawnmowe
 validation, the imitation teacher), evaluation, HPO and the figures all take their methods from
 here:
 
-* :data:`AGENT` — the trained PPO agent (:func:`agent_method`);
+* :data:`AGENT` — the trained agent (:func:`agent_method`);
+* :data:`CLONE` — its start, the behaviour clone of ``train.imitation`` (the same loader);
 * :data:`LAWNMOWER` — the boustrophedon sweep of the paper (:func:`lawnmower_factory`);
 * :data:`FIXED_PATTERN`, :data:`PRIOR_LAWNMOWER`, :data:`GREEDY` — the baselines built from the
   artifacts :func:`floodrl.experiment.baselines.fit_baselines` fits on the training tiles
@@ -41,6 +42,7 @@ from floodrl.tile import Tile
 
 # Method names: the ``method`` column of the episode table and the keys of ``baselines.methods``.
 AGENT = "agent"
+CLONE = "clone"  # the agent's policy at step 0: the clone of train.imitation
 LAWNMOWER = "lawnmower"
 FIXED_PATTERN = "fixed_pattern"
 PRIOR_LAWNMOWER = "prior_lawnmower"

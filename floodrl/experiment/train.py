@@ -47,6 +47,7 @@ from floodrl.experiment import resume, stage_inputs
 from floodrl.experiment.augment import augment
 from floodrl.experiment.callbacks import (
     BEST_FILE,
+    START_FILE,
     MODEL_FILE,
     AfterValidationCallback,
     CheckpointCallback,
@@ -60,6 +61,7 @@ from floodrl.experiment.callbacks import (
     load_state,
     new_state,
 )
+from floodrl.experiment.expert_iteration import best_of_k
 from floodrl.experiment.imitation import clone_behaviour, collect_demonstrations
 from floodrl.experiment.methods import imitation_teacher, lawnmower_factory
 from floodrl.experiment.prior_channels import attach_prior, fit_prior, uses_context
@@ -82,7 +84,7 @@ from floodrl.tile import Tile
 
 # The final outputs of the train stage, written as one set (dvc.yaml's outs of ``train`` but the
 # checkpoints, which persist and are written as training goes).
-TRAIN_OUTPUTS = (paths.MODEL, paths.PRIOR, paths.TRAIN_HISTORY, paths.TRAIN_METRICS,
+TRAIN_OUTPUTS = (paths.MODEL, paths.CLONE, paths.PRIOR, paths.TRAIN_HISTORY, paths.TRAIN_METRICS,
                  paths.run_record("train"))
 
 
@@ -220,8 +222,8 @@ def train_agent(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params: 
                 model_path: Path, checkpoint_dir: Path,
                 baseline: Predictor | Callable[[Sequence[Any]], Predictor] | None = None,
                 on_validation: Callable[[dict[str, float]], None] | None = None,
-                teacher: Callable[[Sequence[Any]], Any] | None = None
-                ) -> TrainResult:
+                teacher: Callable[[Sequence[Any]], Any] | None = None,
+                clone_path: Path | None = None) -> TrainResult:
     """Train (or resume training) the fleet policy.
 
     Args:
@@ -233,7 +235,10 @@ def train_agent(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params: 
         baseline: A controller (or factory) validated once for reference (the Lawnmower).
         on_validation: Called with every validation row.
         teacher: Controller factory cloned before PPO when ``train.imitation`` is not
-            ``none`` (fresh runs only; a resumed run has its cloned start in the checkpoint).
+            ``none`` (fresh runs only; a resumed run has its cloned start in the checkpoint),
+            and searched against in expert iteration (``train.exit_iterations``).
+        clone_path: Where the policy at step 0 (the clone, or the untrained start) is
+            written, for evaluation beside the trained agent; None = not written.
 
     Returns:
         The :class:`TrainResult`; the MLflow run, if one is active, received the curves.
@@ -273,6 +278,7 @@ def train_agent(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params: 
         state = new_state(fp, cfg.eval_every_steps, cfg.checkpoint_every_steps)
         if cfg.imitation != "none":
             state["imitation"] = _imitate(model, train_tiles, params, teacher)
+        write_atomic(checkpoint_dir / START_FILE, lambda tmp: model.save(tmp))
     model.set_logger(Logger(None, [MlflowWriter()]))
     if params.fleet.safety_shield and cfg.shield == "policy":
         height_m, width_m = train_tiles[0].size_m
@@ -306,6 +312,10 @@ def train_agent(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params: 
     if resuming:
         # Last, as PPO.load reseeded every generator: the run continues where it stopped.
         resume.load(checkpoint_dir, model, state["resume"])
+    elif cfg.exit_iterations:
+        if teacher is None:
+            raise ValueError(f"train.exit_iterations={cfg.exit_iterations}: no teacher was given")
+        _expert_iteration(model, train_tiles, params, teacher, validation)
     if remaining > 0:
         model.learn(total_timesteps=remaining, callback=callbacks,
                     reset_num_timesteps=False, log_interval=1, progress_bar=False)
@@ -325,12 +335,54 @@ def train_agent(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params: 
 
     best_file = checkpoint_dir / BEST_FILE
     write_atomic(model_path, lambda tmp: shutil.copyfile(best_file, tmp))
+    if clone_path is not None:
+        start_file = checkpoint_dir / START_FILE
+        if not start_file.is_file():
+            raise ValueError(f"{start_file}: the checkpoint has no start model; remove "
+                             f"{checkpoint_dir} to train afresh")
+        write_atomic(clone_path, lambda tmp: shutil.copyfile(start_file, tmp))
     assert keep_best.best is not None  # the final validation ran or an earlier one was kept
     return TrainResult(model_path=model_path, num_timesteps=int(model.num_timesteps),
                        wall_s=wall, steps_per_s=trained_here / max(wall, 1e-9),
                        best=dict(keep_best.best), history=list(validation.history),
                        resumed_from=resumed_from, device=device,
                        baseline=dict(state.get("baseline") or {}))
+
+
+def _expert_iteration(model: PPO, train_tiles: Sequence[Tile], params: Params,
+                      teacher: Callable[[Sequence[Any]], Any],
+                      validation: ValidationCallback) -> None:
+    """``train.exit_iterations`` rounds of best-of-K search and distillation
+    (:mod:`floodrl.experiment.expert_iteration`), each followed by a validation at the
+    decisions flown so far (``model.num_timesteps``); the start is validated first."""
+    cfg = params.train
+    validation.init_callback(model)
+    validation.num_timesteps = int(model.num_timesteps)
+    if not validation.history:
+        validation.validate()
+    tiles = training_tile_list(train_tiles, params)
+    extractor = model.policy.features_extractor
+    resample = extractor.resample if isinstance(extractor, LateFusionExtractor) else None
+    for round_ in range(cfg.exit_iterations):
+        found = best_of_k(model.policy, teacher, tiles, params, cfg.exit_starts,
+                          cfg.exit_samples, cfg.seed + 1000 + round_, resample=resample,
+                          progress=cfg.progress_bar)
+        fit = clone_behaviour(model.policy, found.demos, cfg.exit_epochs,
+                              params.ppo.batch_size, cfg.exit_lr, cfg.seed + 1000 + round_)
+        model.num_timesteps += found.decisions
+        log_metrics({"exit/policy_wins": found.policy_wins / found.starts,
+                     "exit/teacher_return": found.teacher_return,
+                     "exit/sample_return": found.sample_return,
+                     "exit/kept_return": found.kept_return,
+                     "exit/accuracy": fit[-1]["accuracy"]}, step=model.num_timesteps)
+        print(f"expert iteration {round_ + 1}/{cfg.exit_iterations}: policy beat the teacher "
+              f"on {found.policy_wins}/{found.starts} starts, kept return "
+              f"{found.kept_return:.1f} (teacher {found.teacher_return:.1f}, samples "
+              f"{found.sample_return:.1f})", file=sys.stderr, flush=True)
+        validation.num_timesteps = int(model.num_timesteps)
+        validation.validate()
+    # PPO's first validation comes a full interval after the search's last one.
+    validation.state["next_eval"] = int(model.num_timesteps) + cfg.eval_every_steps
 
 
 def _imitate(model: PPO, train_tiles: Sequence[Tile], params: Params,
@@ -376,6 +428,21 @@ def _imitate(model: PPO, train_tiles: Sequence[Tile], params: Params,
     return report
 
 
+def agent_label(params: Params, result: TrainResult) -> str:
+    """What made the kept agent: ``PPO`` (from scratch), ``clone`` (the kept model is the
+    step-0 clone), ``clone + ExIt``, ``clone + PPO`` or ``clone + ExIt + PPO``."""
+    step = result.best["step"]
+    if params.train.imitation == "none":
+        return "PPO" if step > 0 else "untrained"
+    name = f"{params.train.imitation} clone"
+    if step <= 0:
+        return name
+    exit_steps = [row["step"] for row in result.history[1:params.train.exit_iterations + 1]]
+    if params.train.exit_iterations and step <= max(exit_steps, default=0.0):
+        return f"{name} + ExIt"
+    return f"{name} + ExIt + PPO" if params.train.exit_iterations else f"{name} + PPO"
+
+
 def run_train(params: Params, root: Path) -> dict[str, Any]:
     """Stage ``train``: PPO on the training tiles, the best model on the validation tiles.
 
@@ -407,7 +474,8 @@ def run_train(params: Params, root: Path) -> dict[str, Any]:
             result = train_agent(train_tiles, val_tiles, params, out[paths.MODEL],
                                  root / paths.CHECKPOINTS,
                                  baseline=lawnmower_factory(params, val_tiles[0].size_m[1]),
-                                 teacher=imitation_teacher(params, train_tiles, val_tiles, prior))
+                                 teacher=imitation_teacher(params, train_tiles, val_tiles, prior),
+                                 clone_path=out[paths.CLONE])
             write_csv_atomic(pd.DataFrame(result.history), out[paths.TRAIN_HISTORY],
                              float_format="%.6g")
             best = {k: v for k, v in result.best.items() if k not in ("step", "wall_s")}
@@ -419,6 +487,7 @@ def run_train(params: Params, root: Path) -> dict[str, Any]:
                 "device": result.device,
                 "arch": params.policy.arch,
                 "best_step": int(result.best["step"]),
+                "agent_label": agent_label(params, result),
                 "val": {"agent": best, "lawnmower": result.baseline},
             }
             write_json_atomic(out[paths.TRAIN_METRICS], metrics)
