@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -10,6 +11,7 @@ import pytest
 
 from floodrl.config import Params, Ppo, Train
 from floodrl.experiment.expert_iteration import best_of_k
+from floodrl.experiment.train import agent_label, train_agent
 from floodrl.sim.fixtures import make_tile
 
 TILE_PX = 300
@@ -74,3 +76,25 @@ def test_search_rejects_empty_input() -> None:
     params = _params()
     with pytest.raises(ValueError, match="expert iteration"):
         best_of_k(_Constant(1), lambda bank: _Constant(1), [], params, n_starts=1, k=1, seed=0)
+
+
+def test_training_with_expert_iteration_validates_each_round(tmp_path: Path) -> None:
+    """Clone → 2 rounds of search → PPO: a validation at the clone (step 0), one after each
+    round at the decisions flown so far, then PPO's; the clone is written for evaluation."""
+    base = _params()
+    params = dataclasses.replace(base, train=dataclasses.replace(
+        base.train, imitation="greedy", imitation_episodes=4, imitation_epochs=1,
+        exit_iterations=2, exit_starts=2, exit_samples=2, exit_epochs=1,
+        total_timesteps=400, eval_every_steps=128, checkpoint_every_steps=128, eval_seeds=1))
+    tiles = _tiles()
+    result = train_agent(tiles, tiles[:1], params, tmp_path / "agent.zip", tmp_path / "ckpt",
+                         teacher=lambda bank: _Constant(1, first=0),
+                         clone_path=tmp_path / "clone.zip")
+    steps = [row["step"] for row in result.history]
+    assert steps[0] == 0 and steps[1] > 0 and steps[2] > steps[1]
+    assert steps[3] >= steps[2] + 128  # PPO's first validation a full interval later
+    assert result.num_timesteps >= 400
+    assert (tmp_path / "clone.zip").is_file() and (tmp_path / "agent.zip").is_file()
+    label = agent_label(params, result)
+    assert label.startswith("greedy clone")
+    assert label == "greedy clone" if result.best["step"] == 0 else "+" in label
