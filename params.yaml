@@ -36,7 +36,7 @@ data:
     backoff_s: 1.0
     timeout_s: 60
   local:
-    ems: null                    # EMS directory or vector zip (GeoJSON or shapefile)
+    ems: null                    # EMS directory or vector zip (GeoJSON or shapefile), or a list of them
     osm: null                    # optional: .osm, .osm.pbf, .gpkg or .geojson
     dem: null                    # optional: GeoTIFF or SRTM .hgt
 grid:
@@ -51,6 +51,8 @@ tiles:
   min_osm_coverage: 0.0          # keep tiles with this fraction inside the OSM extent (0 = all)
   important_min_damage_px: 1000  # damage pixels (2 m, i.e. 4,000 m² of footprint) for "important"
   split_seed: 7
+  split: stratified              # stratified (val/test drawn below) | all_test (every kept tile tests)
+  test_products: []              # EMS products held out whole as the test split (tile index `product`)
   val:
     important: 2
     empty: 2

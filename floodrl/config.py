@@ -113,6 +113,7 @@ Augmentation = Literal["none", "dihedral"]
 Device = Literal["auto", "cpu", "cuda"]
 PriorModel = Literal["hgb", "logistic"]
 Calibration = Literal["isotonic", "none"]
+SplitMode = Literal["stratified", "all_test"]
 BaselineMethod = Literal["fixed_pattern", "prior_lawnmower", "greedy_planner"]
 ProfileSection = Literal["policy", "ppo", "train", "evaluate", "figures"]
 HpoSection = Literal["ppo", "reward"]
@@ -317,9 +318,17 @@ class Ahr2021Data:
 
 @_section("data.local")
 class LocalData:
-    """Files a user already has. Paths are relative to the repository root."""
+    """Files a user already has. Paths are relative to the repository root.
 
-    ems: Str | None = None
+    Attributes:
+        ems: One EMS product (folder or vector zip) or a list of them (e.g. a grading map and
+            its monitoring update, or several AOIs): fused into one tile set, the product of
+            each tile recorded in the tile index (``product``).
+        osm: Optional OSM file (``.osm``, ``.osm.pbf``, ``.gpkg``, ``.geojson``).
+        dem: Optional DEM (GeoTIFF or SRTM ``.hgt``).
+    """
+
+    ems: Str | list[Str] | None = None
     osm: Str | None = None
     dem: Str | None = None
 
@@ -396,15 +405,29 @@ class Tiles:
     ``min_osm_coverage`` keeps only tiles with at least this fraction of their area inside the
     OSM source's extent (its ``.osm`` ``<bounds>``, else the hull of its features), so a partial
     OSM source does not make the tiles outside it look empty of buildings; 0 keeps all.
+
+    ``split``: ``stratified`` draws ``val`` and ``test`` (the rest trains); ``all_test`` puts
+    every kept tile in the test split (a tile store only flown by a model trained elsewhere,
+    ``pipeline.transfer``). ``test_products``: EMS products (names as in the tile index's
+    ``product``) whose tiles are the whole test split; ``test``'s counts are then unused and
+    ``val`` is drawn from the other products' tiles.
     """
 
     min_aoi_fraction: Fraction = 0.25
     min_osm_coverage: Fraction = 0.0
     important_min_damage_px: PositiveInt = 1000
     split_seed: Int = 7
+    split: SplitMode = "stratified"
+    test_products: list[Str] = field(default_factory=list)
     val: SplitCounts = field(default_factory=lambda: SplitCounts(important=2, empty=2))
     test: SplitCounts = field(default_factory=lambda: SplitCounts(important=3, empty=3))
     figure_tile: Str | None = None
+
+    @model_validator(mode="after")
+    def _one_test_rule(self) -> Self:
+        _require(self.split == "stratified" or not self.test_products, "test_products",
+                 "cannot be combined with tiles.split=all_test")
+        return self
 
 
 @_section("fleet")

@@ -34,7 +34,7 @@ from floodrl.geo.raster import (
     tile_sums,
 )
 from floodrl.geo.sources import SourceError, Sources
-from floodrl.geo.tiles import TileSet, TileSetError, classify_tiles, stratified_split
+from floodrl.geo.tiles import TileSet, TileSetError, classify_tiles, split_tiles
 from floodrl.io import atomic_path
 from floodrl.tile import INFRA_BUILDING
 
@@ -48,7 +48,8 @@ class AoiVectors:
     """Every vector layer of an AOI after fusion, in the project CRS (metres).
 
     Attributes:
-        aoi: Assessed-area polygons (union of the EMS products' AOIs).
+        aoi: Assessed-area polygons (union of the EMS products' AOIs), with the ``product``
+            each came from.
         targets: Fused damage footprints with ``grade`` (1–3), ``source`` and ``n_points``:
             the ``damage`` layer, and nothing else.
         buildings: All building footprints of a building source (OSM), possibly empty, with a
@@ -93,6 +94,25 @@ def _concat(frames: list[gpd.GeoDataFrame], crs: str) -> gpd.GeoDataFrame:
     return gpd.GeoDataFrame(pd.concat(frames, ignore_index=True), geometry="geometry", crs=crs)
 
 
+def _aoi_frame(sources: Sources, crs: str) -> gpd.GeoDataFrame:
+    """The products' AOI polygons with their ``product`` name.
+
+    Raises:
+        SourceError: If two EMS products have the same name (the same product given twice).
+    """
+    names = [p.name for p in sources.ems]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise SourceError(f"data: EMS product {twice[0]} given twice")
+    frames = [gpd.GeoDataFrame({"product": [p.name] * len(p.aoi)},
+                               geometry=p.aoi.geometry.to_numpy(), crs=crs)
+              for p in sources.ems if len(p.aoi)]
+    if not frames:
+        return gpd.GeoDataFrame({"product": pd.Series([], dtype=str)},
+                                geometry=gpd.GeoSeries([], crs=crs), crs=crs)
+    return gpd.GeoDataFrame(pd.concat(frames, ignore_index=True), geometry="geometry", crs=crs)
+
+
 def _extent_frame(sources: Sources, crs: str) -> gpd.GeoDataFrame:
     """The OSM extent as a 0- or 1-row frame with its ``kind``."""
     osm = sources.osm
@@ -134,7 +154,7 @@ def fuse_sources(sources: Sources, fusion: Fusion, grid: Grid) -> tuple[AoiVecto
         else:
             context[layer] = _concat([getattr(p, layer) for p in sources.ems], crs)
     vectors = AoiVectors(
-        aoi=_concat([p.aoi for p in sources.ems], crs),
+        aoi=_aoi_frame(sources, crs),
         targets=targets,
         buildings=buildings,
         roads=context["roads"],
@@ -217,14 +237,31 @@ def infra_buildings(vectors: AoiVectors) -> gpd.GeoDataFrame:
     return vectors.buildings
 
 
-def tile_osm_coverage(grid: AoiGrid, extent: gpd.GeoDataFrame | None) -> NDArray[np.float64]:
-    """``(n_tiles,)`` fraction of each grid tile's area inside the OSM extent (0 without one)."""
-    if extent is None or not len(extent):
+def tile_fraction(grid: AoiGrid, area: gpd.GeoDataFrame | None) -> NDArray[np.float64]:
+    """``(n_tiles,)`` fraction of each grid tile's area inside the polygons of ``area`` (0
+    without any)."""
+    if area is None or not len(area):
         return np.zeros(grid.n_tiles)
     bounds = np.array([grid.tile_bounds(i) for i in range(grid.n_tiles)]).reshape(-1, 4)
     boxes = shapely.box(bounds[:, 0], bounds[:, 1], bounds[:, 2], bounds[:, 3])
-    area = shapely.area(shapely.intersection(boxes, shapely.union_all(extent.geometry.values)))
-    return np.clip(area / grid.tile_size_m**2, 0.0, 1.0)
+    inside = shapely.area(shapely.intersection(boxes, shapely.union_all(area.geometry.values)))
+    return np.clip(inside / grid.tile_size_m**2, 0.0, 1.0)
+
+
+def tile_osm_coverage(grid: AoiGrid, extent: gpd.GeoDataFrame | None) -> NDArray[np.float64]:
+    """``(n_tiles,)`` fraction of each grid tile's area inside the OSM extent (0 without one)."""
+    return tile_fraction(grid, extent)
+
+
+def tile_products(grid: AoiGrid, aoi: gpd.GeoDataFrame) -> NDArray[np.str_]:
+    """``(n_tiles,)`` the EMS product whose AOI covers most of each grid tile (``""`` where
+    none does; an AOI frame without ``product`` names every tile ``""``)."""
+    if "product" not in aoi.columns or not len(aoi):
+        return np.full(grid.n_tiles, "", dtype=object)
+    names = sorted({str(v) for v in aoi["product"]})
+    fractions = np.stack([tile_fraction(grid, aoi[aoi["product"] == name]) for name in names])
+    best = np.asarray(names, dtype=object)[np.argmax(fractions, axis=0)]
+    return np.where(fractions.max(axis=0) > 0, best, "")
 
 
 def build_tileset(
@@ -333,17 +370,17 @@ def build_tileset(
     table["osm_coverage"] = osm_coverage
     table["osm_extent"] = vectors.extent_kind
     table["building_source"] = np.where(osm_coverage > 0, vectors.building_source, NO_SOURCE)
+    table["product"] = tile_products(grid, vectors.aoi)
     table["class"] = classify_tiles(
         table["damage_px"].to_numpy(), tiles_config.important_min_damage_px
     )
     table["split"] = "excluded"
     kept_table = table.iloc[keep].reset_index(drop=True)
-    kept_table["split"] = stratified_split(
+    kept_table["split"] = split_tiles(
         kept_table["tile_id"].to_numpy().astype(str),
         kept_table["class"].to_numpy().astype(str),
-        tiles_config.val,
-        tiles_config.test,
-        tiles_config.split_seed,
+        kept_table["product"].to_numpy().astype(str),
+        tiles_config,
     )
     table.loc[keep, "split"] = kept_table["split"].to_numpy()
     steps.update()
@@ -359,6 +396,11 @@ def build_tileset(
         "dem_range_m": [round(low, 2), round(high, 2)],
         "dem_coverage_mean": round(float(kept_table["dem_coverage"].mean()), 4),
         "splits": {s: int((kept_table["split"] == s).sum()) for s in ("train", "val", "test")},
+        "products": {
+            str(name): {s: int(((kept_table["product"] == name) & (kept_table["split"] == s))
+                               .sum()) for s in ("train", "val", "test")}
+            for name in sorted(set(kept_table["product"]))
+        },
         "classes": {
             c: int((kept_table["class"] == c).sum()) for c in ("important", "empty", "other")
         },

@@ -91,9 +91,11 @@ def prepare_scenario(
             [str(p) for p in fetched.dem_tiles],
         )
     if data.scenario == "local":
-        ems = _local_path(data.local.ems, "data.local.ems", root)
-        if ems is None:
+        given = data.local.ems
+        if given is None or (isinstance(given, list) and not given):
             raise SourceError("data.local.ems: required when data.scenario=local")
+        items = given if isinstance(given, list) else [given]
+        ems = [str(_local_path(item, "data.local.ems", root)) for item in items]
         osm = _local_path(data.local.osm, "data.local.osm", root)
         dem = _local_path(data.local.dem, "data.local.dem", root)
         if osm is None:
@@ -103,5 +105,5 @@ def prepare_scenario(
             )
         if dem is None:
             logger.warning("data.local.dem not set: the terrain layer is 0 everywhere")
-        return SourceManifest("local", [ems], osm, [dem] if dem else [])
+        return SourceManifest("local", ems, osm, [dem] if dem else [])
     raise SourceError(f"data.scenario: unknown scenario {data.scenario!r}")

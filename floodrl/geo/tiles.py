@@ -32,7 +32,7 @@ import shapely
 import xarray as xr
 from numpy.typing import NDArray
 
-from floodrl.config import SplitCounts
+from floodrl.config import SplitCounts, Tiles
 from floodrl.io import atomic_dir, atomic_path
 from floodrl.tile import LAYERS, Tile
 
@@ -41,7 +41,8 @@ MANIFEST = "manifest.json"  # every file of a store: size and SHA-256 digest
 MANIFEST_FORMAT = "floodrl-zarr-manifest/1"
 SHARD_TILES = 32
 # Per-tile statistics carried into the stores as coordinates; the tile index has all of them.
-ZARR_TILE_COLUMNS = ("class", "split", "aoi_fraction", "dem_coverage", "damage_px", "flood_px")
+ZARR_TILE_COLUMNS = ("class", "split", "product", "aoi_fraction", "dem_coverage", "damage_px",
+                     "flood_px")
 
 
 def _flag_attrs(long_name: str, values: list[int], meanings: str,
@@ -144,6 +145,53 @@ def stratified_split(
         drawn = rng.permutation(members)
         split[drawn[:wanted_val]] = "val"
         split[drawn[wanted_val : wanted_val + wanted_test]] = "test"
+    return split
+
+
+def split_tiles(
+    tile_ids: NDArray[np.str_],
+    classes: NDArray[np.str_],
+    products: NDArray[np.str_],
+    config: Tiles,
+) -> NDArray[np.str_]:
+    """The split of every kept tile under ``tiles.split`` and ``tiles.test_products``.
+
+    Args:
+        tile_ids: ``(n,)`` tile ids.
+        classes: ``(n,)`` ``important`` / ``empty`` / ``other``.
+        products: ``(n,)`` the EMS product of each tile (tile index ``product``).
+        config: The ``tiles`` section.
+
+    Returns:
+        ``(n,)`` ``train`` / ``val`` / ``test``: ``all_test`` puts every tile in ``test``; with
+        ``test_products`` the tiles of those products are ``test`` and ``val`` is drawn
+        (:func:`stratified_split`) from the others; otherwise :func:`stratified_split`.
+
+    Raises:
+        TileSetError: If a test product names no kept tile's product, no tile is left to train
+            or validate on, or a class has too few tiles for the draw.
+    """
+    if config.split == "all_test":
+        return np.full(tile_ids.shape, "test", dtype="<U5")
+    if not config.test_products:
+        return stratified_split(tile_ids, classes, config.val, config.test, config.split_seed)
+    known = sorted(set(products.tolist()))
+    unknown = [name for name in config.test_products if name not in known]
+    if unknown:
+        raise TileSetError(
+            f"tiles.test_products: {unknown[0]!r} is not the product of any kept tile "
+            f"(products: {', '.join(known)})"
+        )
+    held = np.isin(products, config.test_products)
+    if held.all():
+        raise TileSetError(
+            "tiles.test_products: every kept tile belongs to a test product; nothing left to "
+            "train on (use tiles.split=all_test for a store that is only flown)"
+        )
+    split = np.full(tile_ids.shape, "test", dtype="<U5")
+    rest = np.flatnonzero(~held)
+    split[rest] = stratified_split(tile_ids[rest], classes[rest], config.val,
+                                   SplitCounts(important=0, empty=0), config.split_seed)
     return split
 
 
