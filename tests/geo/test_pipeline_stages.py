@@ -9,15 +9,16 @@ from typing import Any
 import geopandas as gpd
 import numpy as np
 import pytest
+import shapely
 import yaml
 
 from floodrl import paths
-from floodrl.config import params_from_dict
+from floodrl.config import ConfigError, params_from_dict
 from floodrl.geo.pipeline_stages import run_fetch, run_tiles, run_vectors
 from floodrl.geo.sources import SourceError, read_ems_product
 from floodrl.geo.tiles import TileSetError, read_tile_index, read_tiles
 
-from .conftest import EMS_REAL, SRTM_REAL, X0, Y0, building, write_osm_xml
+from .conftest import EMS_REAL, SRTM_REAL, X0, Y0, building, write_geojson, write_osm_xml
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -105,6 +106,76 @@ def test_min_osm_coverage_keeps_the_tiles_the_osm_bounds_cover(
     with pytest.raises(TileSetError, match=r"^no tile inside the AOI has tiles.min_osm_coverage="
                        r"0.5 of its area inside the OSM extent \(none; largest: 0.000\)$"):
         run_tiles(params, tmp_path / "none", progress=False)
+
+
+SECOND_PRODUCT = "TEST002_AOI02_GRA_PRODUCT"
+FIRST_PRODUCT = "TEST001_AOI01_GRA_PRODUCT"
+
+
+def _second_product(folder: Path) -> Path:
+    """A second small EMS product (GeoJSON, CRS84) east of the tiny AOI: 2 × 2 km, two tiles
+    with damage (fallback squares, no OSM there) and two without."""
+    folder.mkdir(parents=True)
+    aoi = shapely.box(X0 + 3000, Y0, X0 + 5000, Y0 + 2000)
+    write_geojson(folder / f"{SECOND_PRODUCT}_areaOfInterestA_r1_v1.json", "aoi",
+                  [({"emsr_id": "TEST002", "area_id": "02"}, aoi)])
+    points = [({"damage_gra": grade, "notation": "Building point"},
+               shapely.Point(X0 + 3300 + 40 * k, Y0 + 1500 + 1000 * row - 1000))
+              for row in (0, 1) for k, grade in enumerate(["Damaged", "Destroyed", "Damaged"])]
+    write_geojson(folder / f"{SECOND_PRODUCT}_builtUpP_r1_v1.json", "points", points)
+    write_geojson(folder / f"{SECOND_PRODUCT}_observedEventA_r1_v1.json", "flood",
+                  [({"event_type": "5-Flood", "notation": "Flood trace"},
+                    shapely.box(X0 + 3100, Y0 + 200, X0 + 3500, Y0 + 1800))])
+    return folder
+
+
+def test_several_ems_products_fuse_into_one_tile_set_with_the_product_per_tile(
+    tiny_aoi: dict[str, Path], tmp_path: Path
+) -> None:
+    """``data.local.ems`` as a list: one tile set, the product of each tile in the index and
+    the stores, and ``tiles.test_products`` holding a whole product out as the test split."""
+    second = _second_product(tmp_path / "ems2")
+    local = {"ems": [str(tiny_aoi["ems"]), str(second)], "osm": str(tiny_aoi["osm"])}
+    metrics = _run_all(_params(local, val={"important": 1, "empty": 1},
+                               test_products=[SECOND_PRODUCT]), tmp_path / "run")
+    fusion = json.loads((tmp_path / "run" / paths.FUSION_METRICS).read_text())
+    assert fusion["products"] == [FIRST_PRODUCT, SECOND_PRODUCT]
+    assert fusion["points"] == 5 + 6 and fusion["fallback"] == 1 + 6
+    index = read_tile_index(tmp_path / "run" / paths.TILE_INDEX)
+    product = dict(zip(index["tile_id"], index["product"], strict=True))
+    assert {t: p for t, p in product.items() if t.startswith(("E363", "E364"))} == dict.fromkeys(
+        ["E363_N5590", "E363_N5591", "E364_N5590", "E364_N5591"], SECOND_PRODUCT)
+    assert {product[t] for t in ("E360_N5590", "E360_N5591", "E361_N5591")} == {FIRST_PRODUCT}
+    kept = index[index["split"] != "excluded"]
+    test = kept[kept["split"] == "test"]
+    assert set(test["product"]) == {SECOND_PRODUCT} and len(test) == 4
+    assert set(kept.loc[kept["split"] != "test", "product"]) == {FIRST_PRODUCT}
+    assert metrics["products"][SECOND_PRODUCT] == {"train": 0, "val": 0, "test": 4}
+    assert metrics["products"][FIRST_PRODUCT]["val"] == 2
+    stored = read_tiles(tmp_path / "run" / paths.tile_store("test"))
+    assert sorted(t.tile_id for t in stored) == sorted(test["tile_id"])
+    assert sum(int(t.damage.max() > 0) for t in stored) == 2
+
+    with pytest.raises(TileSetError, match=r"^tiles.test_products: 'NOPE' is not the product of "
+                       r"any kept tile \(products: TEST001_AOI01_GRA_PRODUCT, "
+                       r"TEST002_AOI02_GRA_PRODUCT\)$"):
+        run_tiles(_params(local, test_products=["NOPE"]), tmp_path / "run", progress=False)
+    twice = _params({"ems": [str(second), str(second)]})
+    run_fetch(twice, tmp_path / "twice", progress=False)
+    with pytest.raises(SourceError, match=f"EMS product {SECOND_PRODUCT} given twice"):
+        run_vectors(twice, tmp_path / "twice")
+
+
+def test_split_all_test_puts_every_kept_tile_in_the_test_store(
+    tiny_aoi: dict[str, Path], tmp_path: Path
+) -> None:
+    metrics = _run_all(_params({"ems": str(tiny_aoi["ems"])}, split="all_test"), tmp_path)
+    assert metrics["splits"] == {"train": 0, "val": 0, "test": metrics["kept_tiles"]}
+    assert read_tiles(tmp_path / paths.tile_store("train")) == []
+    assert len(read_tiles(tmp_path / paths.tile_store("test"))) == metrics["kept_tiles"]
+    with pytest.raises(ConfigError, match="tiles.test_products: cannot be combined with "
+                       "tiles.split=all_test"):
+        _params({"ems": str(tiny_aoi["ems"])}, split="all_test", test_products=["X"])
 
 
 def test_aoi_that_overlaps_no_tile(tiny_aoi: dict[str, Path], tmp_path: Path) -> None:
