@@ -316,19 +316,29 @@ class Ahr2021Data:
     timeout_s: PositiveFloat = 60.0
 
 
+def _one_or_many(value: Any) -> Any:
+    """``data.local.ems``: one path or a list of paths, always kept as a list."""
+    if isinstance(value, str):
+        return [value]
+    if value is None or isinstance(value, list):
+        return value
+    raise PydanticCustomError("config", "{problem}", {
+        "key": "", "problem": f"expected a string or a list of strings, got {value!r}"})
+
+
 @_section("data.local")
 class LocalData:
     """Files a user already has. Paths are relative to the repository root.
 
     Attributes:
         ems: One EMS product (folder or vector zip) or a list of them (e.g. a grading map and
-            its monitoring update, or several AOIs): fused into one tile set, the product of
-            each tile recorded in the tile index (``product``).
+            its monitoring update, or several AOIs), kept as a list: fused into one tile set,
+            the product of each tile recorded in the tile index (``product``).
         osm: Optional OSM file (``.osm``, ``.osm.pbf``, ``.gpkg``, ``.geojson``).
         dem: Optional DEM (GeoTIFF or SRTM ``.hgt``).
     """
 
-    ems: Str | list[Str] | None = None
+    ems: Annotated[list[Str] | None, BeforeValidator(_one_or_many)] = None
     osm: Str | None = None
     dem: Str | None = None
 
@@ -350,7 +360,7 @@ class Data:
 
     @model_validator(mode="after")
     def _local_needs_ems(self) -> Self:
-        _require(self.scenario != "local" or self.local.ems is not None, "local.ems",
+        _require(self.scenario != "local" or bool(self.local.ems), "local.ems",
                  "required when data.scenario=local")
         return self
 

@@ -91,11 +91,9 @@ def prepare_scenario(
             [str(p) for p in fetched.dem_tiles],
         )
     if data.scenario == "local":
-        given = data.local.ems
-        if given is None or (isinstance(given, list) and not given):
+        if not data.local.ems:
             raise SourceError("data.local.ems: required when data.scenario=local")
-        items = given if isinstance(given, list) else [given]
-        ems = [str(_local_path(item, "data.local.ems", root)) for item in items]
+        ems = [str(_local_path(item, "data.local.ems", root)) for item in data.local.ems]
         osm = _local_path(data.local.osm, "data.local.osm", root)
         dem = _local_path(data.local.dem, "data.local.dem", root)
         if osm is None:
