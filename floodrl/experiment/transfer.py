@@ -46,7 +46,7 @@ from floodrl.experiment.methods import (
     baseline_methods,
     lawnmower_factory,
 )
-from floodrl.experiment.prior_channels import context_tiles, fit_prior
+from floodrl.experiment.prior_channels import attach_prior, context_tiles, fit_prior
 from floodrl.experiment.prior_model import PriorModel, evaluate_prior
 from floodrl.experiment.replay import add_adaptation
 from floodrl.experiment.rollout import MethodFactory, Predictor, run_episodes
@@ -284,8 +284,10 @@ def run_transfer(params: Params, root: Path, tiles_dir: Path, out_dir: Path,
         renamed: dict[str, Predictor | MethodFactory] = {
             f"{m}{TARGET_PRIOR_SUFFIX}": f for m, f in refit.items()}
         prior_of.update({m: "target training tiles" for m in renamed})
-        # Plain tiles: a tile carrying the training prior would be flown on that prior.
-        rows = pd.concat([rows, _fly(target.test, renamed, params, seeds, target.classes)],
+        # The tiles carry the target prior: the planners read a tile's own prior map when it
+        # has one (the training prior otherwise), and the context channels need one.
+        refit_tiles = attach_prior(target.test, target_prior)
+        rows = pd.concat([rows, _fly(refit_tiles, renamed, params, seeds, target.classes)],
                          ignore_index=True)
     confidence = params.evaluate.confidence
     with_targets = sum(1 for t in target.test

@@ -15,6 +15,7 @@ from stable_baselines3 import PPO
 
 from floodrl import paths
 from floodrl.config import Params
+from floodrl.experiment.prior_channels import attach_prior, fit_prior
 from floodrl.experiment.transfer import TARGET_PRIOR_SUFFIX, TRANSFER_FILES, run_transfer
 from floodrl.geo.tiles import TileSet, TileSetError, write_zarr
 from floodrl.policy import FleetPolicy, policy_kwargs
@@ -29,7 +30,10 @@ PRIOR_METHODS = ["prior_lawnmower", "greedy_planner"]
 
 
 def _params() -> Params:
-    return tiny_params()
+    """The tiny set-up with the context channels on (the agent sees the training prior)."""
+    params = tiny_params()
+    return dataclasses.replace(params, observation=dataclasses.replace(
+        params.observation, layer_window_m=400.0, context_window_m=1200.0))
 
 
 @pytest.fixture(scope="module")
@@ -42,10 +46,14 @@ def source(tmp_path_factory: pytest.TempPathFactory) -> Path:
         "test": [(make_tile("village", TILE_PX, 4), "important")],
     })
     params = _params()
-    venv = BatchedFleetVecEnv([make_tile("village", TILE_PX, 1)], 2, fleet=params.fleet, seed=0)
-    model = PPO(FleetPolicy, venv, n_steps=8, batch_size=16, policy_kwargs=policy_kwargs("fast"),
-                device="cpu")
+    train = [make_tile("village", TILE_PX, s) for s in (1, 2)]
+    prior = fit_prior(params, train, [])
     (root / paths.MODELS_DIR).mkdir()
+    prior.save(root / paths.PRIOR)
+    venv = BatchedFleetVecEnv(attach_prior(train, prior), 2, fleet=params.fleet,
+                              observation=params.observation, seed=0)
+    model = PPO(FleetPolicy, venv, n_steps=8, batch_size=16,
+                policy_kwargs=policy_kwargs("fast"), device="cpu")
     model.save(root / paths.MODEL)
     return root
 
@@ -103,7 +111,8 @@ def test_transfer_flies_every_method_on_the_target_test_tiles(source: Path, tmp_
     per_tile = rows[rows["method"] == "agent"].groupby("tile_id")["discovery"].mean()
     assert agent["discovery"]["mean"] == pytest.approx(per_tile.dropna().mean())
     # The first rows use the training scenario's prior, the second the target's.
-    assert report["prior_of"] == {"prior_lawnmower": "training scenario",
+    assert report["prior_of"] == {"agent": "training scenario",
+                                  "prior_lawnmower": "training scenario",
                                   "greedy_planner": "training scenario",
                                   **dict.fromkeys(second, "target training tiles")}
     assert report["baselines"] == "fitted on the training scenario's tiles"
