@@ -113,6 +113,7 @@ Augmentation = Literal["none", "dihedral"]
 Device = Literal["auto", "cpu", "cuda"]
 PriorModel = Literal["hgb", "logistic"]
 Calibration = Literal["isotonic", "none"]
+SplitMode = Literal["stratified", "all_test"]
 BaselineMethod = Literal["fixed_pattern", "prior_lawnmower", "greedy_planner"]
 ProfileSection = Literal["policy", "ppo", "train", "evaluate", "figures"]
 HpoSection = Literal["ppo", "reward"]
@@ -315,11 +316,29 @@ class Ahr2021Data:
     timeout_s: PositiveFloat = 60.0
 
 
+def _one_or_many(value: Any) -> Any:
+    """``data.local.ems``: one path or a list of paths, always kept as a list."""
+    if isinstance(value, str):
+        return [value]
+    if value is None or isinstance(value, list):
+        return value
+    raise PydanticCustomError("config", "{problem}", {
+        "key": "", "problem": f"expected a string or a list of strings, got {value!r}"})
+
+
 @_section("data.local")
 class LocalData:
-    """Files a user already has. Paths are relative to the repository root."""
+    """Files a user already has. Paths are relative to the repository root.
 
-    ems: Str | None = None
+    Attributes:
+        ems: One EMS product (folder or vector zip) or a list of them (e.g. a grading map and
+            its monitoring update, or several AOIs), kept as a list: fused into one tile set,
+            the product of each tile recorded in the tile index (``product``).
+        osm: Optional OSM file (``.osm``, ``.osm.pbf``, ``.gpkg``, ``.geojson``).
+        dem: Optional DEM (GeoTIFF or SRTM ``.hgt``).
+    """
+
+    ems: Annotated[list[Str] | None, BeforeValidator(_one_or_many)] = None
     osm: Str | None = None
     dem: Str | None = None
 
@@ -341,7 +360,7 @@ class Data:
 
     @model_validator(mode="after")
     def _local_needs_ems(self) -> Self:
-        _require(self.scenario != "local" or self.local.ems is not None, "local.ems",
+        _require(self.scenario != "local" or bool(self.local.ems), "local.ems",
                  "required when data.scenario=local")
         return self
 
@@ -396,15 +415,29 @@ class Tiles:
     ``min_osm_coverage`` keeps only tiles with at least this fraction of their area inside the
     OSM source's extent (its ``.osm`` ``<bounds>``, else the hull of its features), so a partial
     OSM source does not make the tiles outside it look empty of buildings; 0 keeps all.
+
+    ``split``: ``stratified`` draws ``val`` and ``test`` (the rest trains); ``all_test`` puts
+    every kept tile in the test split (a tile store only flown by a model trained elsewhere,
+    ``pipeline.transfer``). ``test_products``: EMS products (names as in the tile index's
+    ``product``) whose tiles are the whole test split; ``test``'s counts are then unused and
+    ``val`` is drawn from the other products' tiles.
     """
 
     min_aoi_fraction: Fraction = 0.25
     min_osm_coverage: Fraction = 0.0
     important_min_damage_px: PositiveInt = 1000
     split_seed: Int = 7
+    split: SplitMode = "stratified"
+    test_products: list[Str] = field(default_factory=list)
     val: SplitCounts = field(default_factory=lambda: SplitCounts(important=2, empty=2))
     test: SplitCounts = field(default_factory=lambda: SplitCounts(important=3, empty=3))
     figure_tile: Str | None = None
+
+    @model_validator(mode="after")
+    def _one_test_rule(self) -> Self:
+        _require(self.split == "stratified" or not self.test_products, "test_products",
+                 "cannot be combined with tiles.split=all_test")
+        return self
 
 
 @_section("fleet")
