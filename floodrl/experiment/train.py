@@ -47,8 +47,8 @@ from floodrl.experiment import resume, stage_inputs
 from floodrl.experiment.augment import augment
 from floodrl.experiment.callbacks import (
     BEST_FILE,
-    START_FILE,
     MODEL_FILE,
+    START_FILE,
     AfterValidationCallback,
     CheckpointCallback,
     ClockCallback,
