@@ -21,8 +21,11 @@ from __future__ import annotations
 import hashlib
 import json
 import warnings
+from collections import OrderedDict
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, overload
 
 import geopandas as gpd
 import numpy as np
@@ -328,19 +331,12 @@ def open_tiles(path: Path) -> xr.Dataset:
         raise TileSetError(f"{path}: not a readable Zarr tile store: {error}") from None
 
 
-def read_tiles(
-    path: Path, expected_tile_px: int | None = None, expected_resolution_m: float | None = None
-) -> list[Tile]:
-    """Load every tile of a split store into memory.
-
-    Args:
-        path: A split store written by :func:`write_zarr`.
-        expected_tile_px: If given, the tile edge in pixels the caller expects.
-        expected_resolution_m: If given, the pixel size the caller expects.
+def _open_checked(path: Path, expected_tile_px: int | None, expected_resolution_m: float | None
+                  ) -> tuple[xr.Dataset, float]:
+    """A verified split store opened lazily, and its pixel size in metres.
 
     Raises:
-        TileSetError: If the store is missing, fails :func:`verify_store` (a missing, truncated
-            or altered file), is unreadable, lacks a layer, or was made for another grid.
+        TileSetError: As :func:`read_tiles` does.
     """
     verify_store(path)
     dataset = open_tiles(path)
@@ -357,31 +353,192 @@ def read_tiles(
         raise TileSetError(
             f"{path}: tiles are at {resolution} m/px, expected {expected_resolution_m} m/px"
         )
+    return dataset, resolution
+
+
+def _read_layers(path: Path, dataset: xr.Dataset, index: int | slice
+                 ) -> dict[str, NDArray[np.generic]]:
+    """The layers (and ``dem_m`` where stored) of tile ``index`` ``(H, W)`` or of a slice of
+    tiles ``(n, H, W)``.
+
+    Raises:
+        TileSetError: Naming the array, if one cannot be read (a file changed after
+            :func:`verify_store`).
+    """
     arrays: dict[str, NDArray[np.generic]] = {}
     for name in (*LAYERS, "dem_m"):
         if name in dataset:
             try:
-                arrays[name] = dataset[name].values
-            except Exception as error:  # a file changed after verify_store: name it
+                arrays[name] = np.asarray(dataset[name][index].values)
+            except Exception as error:
                 first = str(error).splitlines()[0] if str(error) else type(error).__name__
                 raise TileSetError(f"{path}: array {name} cannot be read ({first})") from None
+    return arrays
+
+
+def _tile(tile_id: str, arrays: dict[str, NDArray[np.generic]], j: int | None,
+          resolution: float, origin: tuple[float, float]) -> Tile:
+    """A :class:`Tile` of ``arrays`` (entry ``j`` of stacked ones, or the arrays themselves)."""
+    def layer(name: str) -> NDArray[Any]:
+        array = arrays[name]
+        return array if j is None else array[j]
+
+    return Tile(tile_id=tile_id, dem=layer("dem"), infra=layer("infra"), flood=layer("flood"),
+                damage=layer("damage"), aoi=layer("aoi"), resolution_m=resolution,
+                origin_xy=origin, dem_m=layer("dem_m") if "dem_m" in arrays else None)
+
+
+def read_tiles(
+    path: Path, expected_tile_px: int | None = None, expected_resolution_m: float | None = None
+) -> list[Tile]:
+    """Load every tile of a split store into memory.
+
+    Args:
+        path: A split store written by :func:`write_zarr`.
+        expected_tile_px: If given, the tile edge in pixels the caller expects.
+        expected_resolution_m: If given, the pixel size the caller expects.
+
+    Raises:
+        TileSetError: If the store is missing, fails :func:`verify_store` (a missing, truncated
+            or altered file), is unreadable, lacks a layer, or was made for another grid.
+    """
+    dataset, resolution = _open_checked(path, expected_tile_px, expected_resolution_m)
+    arrays = _read_layers(path, dataset, slice(None))
     ids = [str(value) for value in dataset["tile"].values]
     x_west = dataset["x_west"].values
     y_north = dataset["y_north"].values
-    return [
-        Tile(
-            tile_id=str(ids[i]),
-            dem=arrays["dem"][i],
-            infra=arrays["infra"][i],
-            flood=arrays["flood"][i],
-            damage=arrays["damage"][i],
-            aoi=arrays["aoi"][i],
-            resolution_m=resolution,
-            origin_xy=(float(x_west[i]), float(y_north[i])),
-            dem_m=arrays["dem_m"][i] if "dem_m" in arrays else None,
-        )
-        for i in range(len(ids))
-    ]
+    return [_tile(ids[i], arrays, i, resolution, (float(x_west[i]), float(y_north[i])))
+            for i in range(len(ids))]
+
+
+class LazyTiles(Sequence[Tile]):
+    """The tiles of a split store, read from it one at a time when indexed.
+
+    Tile ``i`` equals ``read_tiles(path)[i]``; ``prepare`` (if given) maps every tile read
+    before it is handed out (e.g. attaching its damage prior), and the ``cache`` tiles
+    handed out last are kept (least recently used dropped first), so memory does not grow with
+    the store. Ids, origins and the per-tile statistics are read once, at construction; the
+    store is checked against its manifest then (:func:`verify_store`), and every tile when read
+    (:meth:`floodrl.tile.Tile.validate`, no NaN in ``dem_m``).
+
+    Args:
+        path: A split store written by :func:`write_zarr`.
+        expected_tile_px: If given, the tile edge in pixels the caller expects.
+        expected_resolution_m: If given, the pixel size the caller expects.
+        cache: Prepared tiles kept (0 = none).
+        prepare: Optional map applied to every tile read.
+
+    Raises:
+        TileSetError: As :func:`read_tiles` does; when indexed, if a tile cannot be read or is
+            invalid (naming the store and the tile).
+    """
+
+    def __init__(self, path: Path, expected_tile_px: int | None = None,
+                 expected_resolution_m: float | None = None, cache: int = 8,
+                 prepare: Callable[[Tile], Tile] | None = None) -> None:
+        self.path = Path(path)
+        self._dataset, self.resolution_m = _open_checked(self.path, expected_tile_px,
+                                                         expected_resolution_m)
+        self.ids = [str(value) for value in self._dataset["tile"].values]
+        self._origins = np.stack([self._dataset["x_west"].values.astype(np.float64),
+                                  self._dataset["y_north"].values.astype(np.float64)], axis=1)
+        self.cache = max(0, int(cache))
+        self.prepare = prepare
+        self._kept: OrderedDict[int, Tile] = OrderedDict()
+        self.reads = 0
+
+    def with_prepare(self, prepare: Callable[[Tile], Tile], cache: int | None = None
+                     ) -> LazyTiles:
+        """The same store (opened once) with another ``prepare`` and an empty cache of
+        ``cache`` tiles (default: this one's size)."""
+        other = object.__new__(LazyTiles)
+        other.__dict__.update(self.__dict__)
+        other.prepare = prepare
+        other.cache = self.cache if cache is None else max(0, int(cache))
+        other._kept = OrderedDict()
+        other.reads = 0
+        return other
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    @overload
+    def __getitem__(self, index: int) -> Tile: ...
+
+    @overload
+    def __getitem__(self, index: slice) -> list[Tile]: ...
+
+    def __getitem__(self, index: int | slice) -> Tile | list[Tile]:
+        if isinstance(index, slice):
+            return [self[i] for i in range(*index.indices(len(self)))]
+        i = int(index)
+        if i < 0:
+            i += len(self)
+        if not 0 <= i < len(self):
+            raise IndexError(f"{self.path}: tile {index} of {len(self)}")
+        tile = self._kept.get(i)
+        if tile is not None:
+            self._kept.move_to_end(i)
+            return tile
+        tile = self.read(i)
+        if self.prepare is not None:
+            tile = self.prepare(tile)
+        if self.cache:
+            self._kept[i] = tile
+            while len(self._kept) > self.cache:
+                self._kept.popitem(last=False)
+        return tile
+
+    def read(self, index: int) -> Tile:
+        """Tile ``index`` as stored (not prepared, not cached), checked.
+
+        Raises:
+            TileSetError: If it cannot be read or is invalid.
+        """
+        arrays = _read_layers(self.path, self._dataset, int(index))
+        x_west, y_north = self._origins[index]
+        tile = _tile(self.ids[index], arrays, None, self.resolution_m,
+                     (float(x_west), float(y_north)))
+        try:
+            tile.validate()
+            if tile.dem_m is not None and np.isnan(tile.dem_m).any():
+                raise ValueError(f"tile {tile.tile_id}: layer dem_m contains NaN")
+        except ValueError as error:
+            raise TileSetError(f"{self.path}: {error}") from None
+        self.reads += 1
+        return tile
+
+    def blocks(self, names: Sequence[str] = LAYERS, size: int = SHARD_TILES
+               ) -> Iterator[tuple[int, dict[str, NDArray[np.generic]]]]:
+        """The stored layers ``names`` of ``size`` tiles at a time (one shard per read):
+        ``(first tile, {name: (n, H, W)})``, in order, neither prepared nor cached.
+
+        Raises:
+            TileSetError: If a layer is not in the store or cannot be read.
+        """
+        for name in names:
+            if name not in self._dataset:
+                raise TileSetError(f"{self.path}: tile store lacks layer {name}")
+        for lo in range(0, len(self), size):
+            block = slice(lo, min(lo + size, len(self)))
+            arrays = {}
+            for name in names:
+                try:
+                    arrays[name] = np.asarray(self._dataset[name][block].values)
+                except Exception as error:
+                    first = str(error).splitlines()[0] if str(error) else type(error).__name__
+                    raise TileSetError(f"{self.path}: array {name} cannot be read ({first})"
+                                       ) from None
+            yield lo, arrays
+
+    def layer_max(self, name: str) -> NDArray[np.int64]:
+        """``(n,)`` the largest value of layer ``name`` on every tile, read a shard at a time
+        (e.g. ``layer_max("damage") >= grade``: the tiles with targets)."""
+        out = np.zeros(len(self), np.int64)
+        for lo, arrays in self.blocks((name,)):
+            block = arrays[name]
+            out[lo:lo + len(block)] = block.reshape(len(block), -1).max(axis=1, initial=0)
+        return out
 
 
 def index_frame(table: pd.DataFrame, tile_size_m: float, crs: str) -> gpd.GeoDataFrame:

@@ -10,6 +10,7 @@ import pytest
 from floodrl.config import SplitCounts
 from floodrl.geo.tiles import (
     MANIFEST,
+    LazyTiles,
     TileSet,
     TileSetError,
     classify_tiles,
@@ -19,6 +20,7 @@ from floodrl.geo.tiles import (
     verify_store,
     write_zarr,
 )
+from floodrl.tile import LAYERS, Tile
 
 
 def test_classes() -> None:
@@ -82,6 +84,59 @@ def test_zarr_round_trip_is_sharded_and_georeferenced(tmp_path: Path) -> None:
     np.testing.assert_array_equal(loaded[5].damage, tiles.layers["damage"][5])
     assert loaded[5].origin_xy == (500.0, 100.0)
     assert not list(tmp_path.glob(".train.zarr.tmp*"))
+
+
+def test_lazy_tiles_equal_the_eager_ones_tile_by_tile(tmp_path: Path) -> None:
+    tiles = _tileset(70)  # three shards, the last one partly filled
+    tiles.layers["damage"][7] = 0
+    tiles.layers["damage"][40, 3, 4] = 3
+    path = write_zarr(tiles, tmp_path / "train.zarr")
+    eager = read_tiles(path)
+    lazy = LazyTiles(path, expected_tile_px=50, expected_resolution_m=2.0, cache=4)
+    assert len(lazy) == 70 and lazy.ids == [t.tile_id for t in eager]
+    for i in [*range(70), 3, -1]:
+        mine, theirs = lazy[i], eager[i]
+        assert (mine.tile_id, mine.origin_xy, mine.resolution_m) == (
+            theirs.tile_id, theirs.origin_xy, theirs.resolution_m)
+        for name in (*LAYERS, "dem_m"):
+            a, b = getattr(mine, name), getattr(theirs, name)
+            assert a.dtype == b.dtype and a.shape == (50, 50)
+            np.testing.assert_array_equal(a, b)
+    assert lazy.reads == 71 and len(lazy._kept) == 4  # tile 3 read again, -1 (69) was kept
+    assert [t.tile_id for t in lazy[68:]] == ["E68_N0", "E69_N0"]
+    expected = np.array([int(t.damage.max()) for t in eager])
+    np.testing.assert_array_equal(lazy.layer_max("damage"), expected)
+    assert expected[7] == 0 and expected[40] == 3
+    starts = [lo for lo, _ in lazy.blocks(("dem",))]
+    assert starts == [0, 32, 64]
+    with pytest.raises(IndexError):
+        lazy[70]
+
+
+def test_lazy_tiles_prepare_once_per_cached_read(tmp_path: Path) -> None:
+    path = write_zarr(_tileset(5), tmp_path / "train.zarr")
+    calls: list[str] = []
+
+    def prepare(tile: Tile) -> Tile:
+        calls.append(tile.tile_id)
+        return tile
+
+    lazy = LazyTiles(path, cache=2).with_prepare(prepare)
+    assert lazy[0] is lazy[0] and calls == ["E0_N0"]
+    lazy[1], lazy[2], lazy[0]
+    assert calls == ["E0_N0", "E1_N0", "E2_N0", "E0_N0"]
+    with pytest.raises(TileSetError, match="50 px, expected 500 px"):
+        LazyTiles(path, expected_tile_px=500)
+
+
+def test_lazy_tiles_name_a_bad_tile(tmp_path: Path) -> None:
+    tiles = _tileset(3)
+    tiles.layers["damage"][1, 0, 0] = 7
+    path = write_zarr(tiles, tmp_path / "train.zarr")
+    lazy = LazyTiles(path)
+    assert lazy[0].tile_id == "E0_N0"
+    with pytest.raises(TileSetError, match="train.zarr: tile E1_N0: layer damage has grades"):
+        lazy[1]
 
 
 def test_read_refuses_other_grid(tmp_path: Path) -> None:
