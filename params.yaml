@@ -141,6 +141,7 @@ train:
   dagger_episodes: 80            # clone episodes per DAgger round
   dagger_epochs: 4               # passes after each round, on from the clone (null = imitation_epochs)
   torch_threads: 0               # 0 = one per core (OpenMP waits passively, see floodrl.experiment)
+  tile_cache: 64                 # training tiles held in memory at once (~5 MB each), read from the store as drawn
   device: auto                   # auto (CUDA when present) | cpu | cuda
   eval_every_steps: 20000        # validation on the val tiles (test spawn); best model kept
   eval_seeds: 2                  # episodes per val tile (and variant) per validation

@@ -636,6 +636,10 @@ class Train:
             policy and the shared feature extractor frozen), so that the first updates of a
             cloned policy do not follow the advantages of an untrained critic.
         torch_threads: Threads torch may use; 0 = one per CPU core.
+        tile_cache: Training tiles the train stage holds in memory at once (read from the
+            store when an episode draws one, the least recently used dropped; each costs
+            about 5 MB: layers, prior map and the simulator's planes). At least the number of
+            training tiles keeps all of them, read once; what is learned does not depend on it.
         device: ``auto`` (CUDA when present), ``cpu`` or ``cuda``.
         eval_every_steps: Validation every this many decisions; the best model is kept.
         eval_seeds: Episodes per validation tile at each validation.
@@ -666,6 +670,7 @@ class Train:
     dagger_epochs: PositiveInt | None = None
     critic_warmup_steps: NonNegativeInt = 0
     torch_threads: NonNegativeInt = 0
+    tile_cache: PositiveInt = 64
     device: Device = "auto"
     eval_every_steps: PositiveInt = 20_000
     eval_seeds: PositiveInt = 2

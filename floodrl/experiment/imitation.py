@@ -22,7 +22,7 @@ import logging
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -32,16 +32,71 @@ from tqdm import tqdm
 
 from floodrl.config import Params
 from floodrl.sim.env import FleetCoverageEnv
-from floodrl.tile import Tile
+from floodrl.tile import Tile, TileSet
 
 log = logging.getLogger(__name__)
 
 Teacher = Callable[[Sequence[Any]], Any]
+# Rows a recording reserves, in multiples of its own most decisions: the DAgger rounds that
+# follow append theirs in place (defaults: 160 teacher episodes, then 3 × 80 clone episodes).
+RESERVE = 4
+
+
+class _Rows:
+    """Preallocated demonstration arrays; a :class:`Demonstrations` is a prefix of them.
+
+    The rows past ``filled`` are reserved, not written: NumPy takes large arrays from the
+    operating system, which maps their pages only when first written, so a reserve costs
+    address space, not memory.
+    """
+
+    def __init__(self, capacity: int, image: tuple[int, ...], vector: int, drones: int,
+                 image_dtype: np.dtype[Any]) -> None:
+        self.image = np.empty((capacity, *image), image_dtype)
+        self.vector = np.empty((capacity, vector), np.float32)
+        self.actions = np.empty((capacity, drones), np.int64)
+        self.filled = 0
+
+    @property
+    def capacity(self) -> int:
+        """Rows reserved."""
+        return int(self.actions.shape[0])
+
+    @staticmethod
+    def like(image: NDArray[Any], vector: NDArray[Any], actions: NDArray[Any],
+             capacity: int) -> _Rows:
+        """Rows of the shapes of these (batched) arrays."""
+        return _Rows(capacity, tuple(image.shape[1:]), int(vector.shape[1]),
+                     int(actions.shape[1]), image.dtype)
+
+    def write(self, image: NDArray[Any], vector: NDArray[Any], actions: NDArray[Any]) -> None:
+        """Append rows after ``filled`` (growing the reserve twofold when full)."""
+        m = len(actions)
+        if self.filled + m > self.capacity:
+            grown = _Rows.like(self.image, self.vector, self.actions,
+                               max(2 * self.capacity, self.filled + m))
+            grown.write(self.image[:self.filled], self.vector[:self.filled],
+                        self.actions[:self.filled])
+            self.image, self.vector, self.actions = grown.image, grown.vector, grown.actions
+        lo, hi = self.filled, self.filled + m
+        self.image[lo:hi], self.vector[lo:hi], self.actions[lo:hi] = image, vector, actions
+        self.filled = hi
+
+    def demonstrations(self, episodes: int, seconds: float) -> Demonstrations:
+        """The rows written so far (views)."""
+        n = self.filled
+        return Demonstrations(image=self.image[:n], vector=self.vector[:n],
+                              actions=self.actions[:n], episodes=episodes, seconds=seconds,
+                              rows=self)
 
 
 @dataclass
 class Demonstrations:
     """Observations and the teacher's actions.
+
+    ``a + b`` appends ``b`` to ``a``'s arrays in place when ``a`` is the latest of them and
+    their reserve has room (a DAgger round adds its decisions without copying the earlier
+    ones); otherwise it copies both into new arrays reserving twice their rows.
 
     Attributes:
         image: ``(M, C·N, P', P')`` uint8 egocentric crops (``P'`` = ``P``, or the policy's
@@ -50,6 +105,7 @@ class Demonstrations:
         actions: ``(M, N)`` int64 joint actions (0 left, 1 straight, 2 right).
         episodes: Number of episodes recorded.
         seconds: Wall time of the recording.
+        rows: The preallocated arrays these are a prefix of, if any.
     """
 
     image: NDArray[np.uint8]
@@ -57,16 +113,21 @@ class Demonstrations:
     actions: NDArray[np.int64]
     episodes: int
     seconds: float
+    rows: _Rows | None = field(default=None, repr=False, compare=False)
 
     def __len__(self) -> int:
         return int(self.actions.shape[0])
 
     def __add__(self, other: Demonstrations) -> Demonstrations:
-        return Demonstrations(image=np.concatenate([self.image, other.image]),
-                              vector=np.concatenate([self.vector, other.vector]),
-                              actions=np.concatenate([self.actions, other.actions]),
-                              episodes=self.episodes + other.episodes,
-                              seconds=self.seconds + other.seconds)
+        n = len(self)
+        rows = self.rows
+        tip = (rows is not None and rows.filled == n and self.image.base is rows.image
+               and rows.capacity >= n + len(other))
+        if not tip or rows is None:
+            rows = _Rows.like(self.image, self.vector, self.actions, 2 * (n + len(other)))
+            rows.write(self.image, self.vector, self.actions)
+        rows.write(other.image, other.vector, other.actions)
+        return rows.demonstrations(self.episodes + other.episodes, self.seconds + other.seconds)
 
 
 def collect_demonstrations(tiles: Sequence[Tile], teacher: Teacher, n_episodes: int,
@@ -78,9 +139,11 @@ def collect_demonstrations(tiles: Sequence[Tile], teacher: Teacher, n_episodes: 
     uniformly, with ``spawn.train`` spawns) and record every decision with the teacher's action.
 
     Args:
-        tiles: Tiles to draw from (the training split; repeat a tile to weight it). Each env
-            of the bank holds one copy of every *distinct* tile (by ``tile_id``), and an
-            episode's tile is drawn with the repetition counts as weights.
+        tiles: Tiles to draw from (the training split; repeat a tile to weight it): a list,
+            or a :class:`~floodrl.tile.TileSet` (:func:`floodrl.experiment.train.
+            training_tile_list`). The bank flies every *distinct* tile (by ``tile_id``) and an
+            episode's tile is drawn with the repetition counts as weights; its envs share one
+            copy of the stored tiles' planes (``cache`` of them for a set with a cache).
         teacher: A factory taking the bank of environments and returning a controller with
             SB3's batched ``predict`` (e.g. a factory of
             :func:`floodrl.experiment.methods.baseline_methods`).
@@ -88,8 +151,7 @@ def collect_demonstrations(tiles: Sequence[Tile], teacher: Teacher, n_episodes: 
         params: Environment sections (``fleet``, ``sensor``, ``observation``, ``reward``,
             ``spawn``).
         seed: Seed of the tile draws and spawns.
-        n_envs: Environments flown side by side (each holds the tiles' layers: keep it small
-            for hundreds of augmented tiles; the planners decide env by env anyway).
+        n_envs: Environments flown side by side (the planners decide env by env anyway).
         pilot: Optional controller with SB3's batched ``predict`` (the clone, for DAgger):
             it flies (stochastically), while the teacher, fed the same observations, only
             labels.
@@ -100,7 +162,9 @@ def collect_demonstrations(tiles: Sequence[Tile], teacher: Teacher, n_episodes: 
         progress: Show a progress bar of the episodes (stderr).
 
     Returns:
-        The demonstrations.
+        The demonstrations, written into arrays reserved for every decision the episodes can
+        have (no copy at the end) and three times as many more (where the DAgger rounds' ``+``
+        appends theirs: reserved rows take no memory until written).
 
     Raises:
         ValueError: Without tiles or with ``n_episodes < 1``.
@@ -109,20 +173,13 @@ def collect_demonstrations(tiles: Sequence[Tile], teacher: Teacher, n_episodes: 
         raise ValueError("imitation: needs at least one tile and one episode")
     started = time.perf_counter()
     n_envs = max(1, min(n_envs, n_episodes))
-    first: dict[str, Tile] = {}
-    for tile in tiles:
-        first.setdefault(tile.tile_id, tile)
-    distinct = list(first.values())
-    counts = Counter(tile.tile_id for tile in tiles)
-    weights = np.array([counts[tile_id] for tile_id in first], np.float64) / len(tiles)
+    distinct, weights = _distinct(tiles)
     bank = [FleetCoverageEnv(distinct, fleet=params.fleet, sensor=params.sensor,
                              observation=params.observation, reward=params.reward,
                              spawn=params.spawn, spawn_mode=params.spawn.train)
             for _ in range(n_envs)]
     controller = teacher(bank)
-    images: list[NDArray[np.uint8]] = []
-    vectors: list[NDArray[np.float32]] = []
-    actions: list[NDArray[np.int64]] = []
+    rows: _Rows | None = None
     rng = np.random.default_rng(seed)
     rounds = -(-n_episodes // n_envs)
     bar = tqdm(total=rounds * n_envs, unit="episode", disable=not progress,
@@ -148,21 +205,40 @@ def collect_demonstrations(tiles: Sequence[Tile], teacher: Teacher, n_episodes: 
             if resample is not None:
                 with th.no_grad():
                     image = resample(th.as_tensor(image)).numpy()
-            images.append(image)
-            vectors.append(batch["vector"][live])
-            actions.append(act[live])
+            if rows is None:  # every decision the episodes can have, and 3 times as many more
+                rows = _Rows.like(image, batch["vector"], act,
+                                  RESERVE * rounds * n_envs * bank[0].sim.n_dec)
+            rows.write(image, batch["vector"][live], act[live])
             for i in live:
                 ob, _, terminated, truncated, _ = bank[i].step(flown[i])
                 obs[i] = ob
                 done[i] = bool(terminated or truncated)
         bar.update(n_envs)
     bar.close()
-    demos = Demonstrations(image=np.concatenate(images), vector=np.concatenate(vectors),
-                           actions=np.concatenate(actions), episodes=rounds * n_envs,
-                           seconds=time.perf_counter() - started)
+    assert rows is not None  # every episode has a first decision
+    demos = rows.demonstrations(rounds * n_envs, time.perf_counter() - started)
     log.info("imitation: %d decisions from %d %s episodes in %.0f s", len(demos),
              demos.episodes, "teacher" if pilot is None else "pilot", demos.seconds)
     return demos
+
+
+def _distinct(tiles: Sequence[Tile]) -> tuple[Sequence[Tile], NDArray[np.float64]]:
+    """The distinct tiles of ``tiles`` (by ``tile_id``, in order of first appearance) and the
+    share of ``tiles`` each is; a :class:`~floodrl.tile.TileSet` gives a set of its distinct
+    entries over the same stored tiles (none of them read)."""
+    if isinstance(tiles, TileSet):
+        _, first, counts = np.unique(tiles.entries, axis=0, return_index=True,
+                                     return_counts=True)
+        order = np.argsort(first, kind="stable")
+        subset = TileSet(tiles.sources, tiles.entries[first[order]], cache=tiles.cache,
+                         ids=tiles.ids)
+        return subset, counts[order].astype(np.float64) / len(tiles)
+    first_of: dict[str, Tile] = {}
+    for tile in tiles:
+        first_of.setdefault(tile.tile_id, tile)
+    counts_of = Counter(tile.tile_id for tile in tiles)
+    weights = np.array([counts_of[tile_id] for tile_id in first_of], np.float64) / len(tiles)
+    return list(first_of.values()), weights
 
 
 def clone_behaviour(policy: Any, demos: Demonstrations, epochs: int, batch_size: int,

@@ -22,6 +22,7 @@ from numpy.typing import NDArray
 
 from floodrl.config import Observation, Params
 from floodrl.experiment.prior_model import PriorModel, fit_prior_model, static_layers
+from floodrl.geo.tiles import LazyTiles
 from floodrl.tile import Tile
 
 log = logging.getLogger(__name__)
@@ -56,6 +57,16 @@ def attach_prior(tiles: Sequence[Tile], model: PriorModel) -> list[Tile]:
             maps[tile.tile_id] = model.predict_map(static_layers(tile))
         out.append(dataclasses.replace(tile, prior=maps[tile.tile_id]))
     return out
+
+
+def attach_prior_lazily(tiles: LazyTiles, model: PriorModel) -> LazyTiles:
+    """The lazily read ``tiles`` with ``model``'s prior attached to each tile when it is read
+    (:func:`attach_prior` of that tile; the maps of the tiles the reader keeps, no more, are in
+    memory)."""
+    def prepare(tile: Tile) -> Tile:
+        return dataclasses.replace(tile, prior=model.predict_map(static_layers(tile)))
+
+    return tiles.with_prepare(prepare)
 
 
 def context_tiles(tiles: Sequence[Tile], observation: Observation, prior_path: Path

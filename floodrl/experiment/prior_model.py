@@ -330,7 +330,9 @@ def fit_prior_model(train_tiles: Sequence[Tile], config: PriorMap, min_grade: in
         raise ValueError("prior model: no training tiles")
     rng = np.random.default_rng(seed)
     xs, ys, ws, groups = [], [], [], []
+    ids: list[str] = []  # read once: the tiles may be read lazily from their store
     for g, tile in enumerate(train_tiles):
+        ids.append(tile.tile_id)
         x, y, w = _sample_tile(tile, config, min_grade, rng)
         xs.append(x)
         ys.append(y)
@@ -383,7 +385,7 @@ def fit_prior_model(train_tiles: Sequence[Tile], config: PriorMap, min_grade: in
         report["calibration_folds"] = n_folds
     classifier = _fit(_make_classifier(config, seed), x_all, y_all, w_all)
     model = PriorModel(config=config, min_grade=min_grade, classifier=classifier,
-                       calibrator=calibrator, train_tiles=[t.tile_id for t in train_tiles],
+                       calibrator=calibrator, train_tiles=ids,
                        report=report, columns=columns)
     if val_tiles:
         model.report["val"] = evaluate_prior(model, val_tiles)

@@ -1,7 +1,8 @@
 """What the learning stages read: the tile splits, the tile classes and the params they log.
 
 ``train``, ``evaluate``, ``figures`` and ``hpo`` load their tiles from the Zarr stores of the
-``tiles`` stage (``data/tiles/<split>.zarr``, refusing a store made for another grid), label them
+``tiles`` stage (``data/tiles/<split>.zarr``, refusing a store made for another grid; ``train``
+reads its training split lazily, :func:`open_split`), label them
 from the tile index (``data/tiles/index.gpkg``) and log the params sections they read to MLflow.
 """
 
@@ -14,7 +15,7 @@ from typing import Any
 
 from floodrl import paths
 from floodrl.config import Params, as_dict
-from floodrl.geo.tiles import read_tile_classes, read_tiles
+from floodrl.geo.tiles import LazyTiles, read_tile_classes, read_tiles
 from floodrl.tile import Tile
 
 # The params sections the environment reads (every stage that flies episodes logs them).
@@ -30,6 +31,17 @@ def load_split(params: Params, root: Path, split: str) -> list[Tile]:
     """
     return read_tiles(root / paths.tile_store(split), expected_tile_px=params.grid.tile_px,
                       expected_resolution_m=params.grid.resolution_m)
+
+
+def open_split(params: Params, root: Path, split: str, cache: int) -> LazyTiles:
+    """The tiles of one split read lazily from its store, ``cache`` of them kept in memory
+    (:class:`floodrl.geo.tiles.LazyTiles`; tile ``i`` equals ``load_split(...)[i]``).
+
+    Raises:
+        floodrl.geo.tiles.TileSetError: As :func:`load_split` does.
+    """
+    return LazyTiles(root / paths.tile_store(split), expected_tile_px=params.grid.tile_px,
+                     expected_resolution_m=params.grid.resolution_m, cache=cache)
 
 
 def tile_classes(root: Path) -> dict[str, str]:

@@ -62,7 +62,13 @@ from floodrl.experiment.callbacks import (
 )
 from floodrl.experiment.imitation import clone_behaviour, collect_demonstrations
 from floodrl.experiment.methods import imitation_teacher, lawnmower_factory
-from floodrl.experiment.prior_channels import attach_prior, fit_prior, uses_context
+from floodrl.experiment.prior_channels import (
+    attach_prior,
+    attach_prior_lazily,
+    fit_prior,
+    uses_context,
+)
+from floodrl.experiment.prior_model import PriorModel
 from floodrl.experiment.rollout import Predictor
 from floodrl.experiment.tracking import (
     MlflowWriter,
@@ -72,11 +78,12 @@ from floodrl.experiment.tracking import (
     stage_run,
 )
 from floodrl.experiment.validation import validate
+from floodrl.geo.tiles import LazyTiles
 from floodrl.io import staged_outputs, write_atomic, write_csv_atomic, write_json_atomic
 from floodrl.policy import FleetPolicy, LateFusionExtractor, policy_kwargs
 from floodrl.sim.shield import SafetyShield
 from floodrl.sim.vec_env import BatchedFleetVecEnv
-from floodrl.tile import Tile
+from floodrl.tile import Tile, TileSet
 
 # The final outputs of the train stage, written as one set (dvc.yaml's outs of ``train`` but the
 # checkpoints, which persist and are written as training goes).
@@ -132,8 +139,17 @@ def set_torch_threads(threads: int) -> int:
 
 
 def tiles_digest(tiles: Sequence[Tile]) -> str:
-    """A short hash of tile ids and layers (to tell whether a checkpoint fits these tiles)."""
+    """A short hash of tile ids and layers (to tell whether a checkpoint fits these tiles); a
+    lazily read store is hashed a shard at a time, to the same digest as its tiles in memory."""
     digest = hashlib.sha256()
+    layers = ("dem", "infra", "flood", "damage", "aoi")
+    if isinstance(tiles, LazyTiles):
+        for lo, arrays in tiles.blocks(layers):
+            for j in range(len(arrays["dem"])):
+                digest.update(tiles.ids[lo + j].encode())
+                for name in layers:
+                    digest.update(np.ascontiguousarray(arrays[name][j]).tobytes())
+        return digest.hexdigest()[:16]
     for tile in tiles:
         digest.update(tile.tile_id.encode())
         for layer in (tile.dem, tile.infra, tile.flood, tile.damage, tile.aoi):
@@ -154,34 +170,40 @@ def training_config(params: Params) -> dict[str, Any]:
 def fingerprint(params: Params, train_tiles: Sequence[Tile], val_tiles: Sequence[Tile]) -> str:
     """Hash of the training configuration and tiles; a checkpoint resumes only on a match.
 
-    ``train.progress_bar`` and ``train.device`` do not change what is learned's definition and
-    are left out, so a run can resume on another device.
+    ``train.progress_bar``, ``train.device``, ``train.torch_threads`` and ``train.tile_cache``
+    do not change what is learned and are left out, so a run can resume on another device.
     """
     config = training_config(params)
     config["train"] = {k: v for k, v in config["train"].items()
-                       if k not in ("progress_bar", "device", "torch_threads")}
+                       if k not in ("progress_bar", "device", "torch_threads", "tile_cache")}
     text = json.dumps(config, sort_keys=True) + tiles_digest(train_tiles) + tiles_digest(val_tiles)
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
-def training_tile_list(tiles: Sequence[Tile], params: Params) -> list[Tile]:
+def training_tile_list(tiles: Sequence[Tile], params: Params) -> TileSet:
     """The tiles episodes are drawn from (uniformly): the training tiles (with their dihedral
     variants under ``train.augment: dihedral``), those with any target cell
     ``train.damaged_tile_repeat`` times.
 
-    The variants are views of their tile and the repeats the same objects, so the list costs
-    no tile memory; the simulator keeps one copy of each tile's planes
-    (:mod:`floodrl.sim.planes`)."""
+    A :class:`~floodrl.tile.TileSet` of ``(tile, variant)`` entries over ``tiles``: the variants
+    are views of their tile and the repeats the same entries, so the list costs no tile memory;
+    the simulator keeps one copy of each tile's planes (:mod:`floodrl.sim.planes`). Over a
+    lazily read store (:class:`~floodrl.geo.tiles.LazyTiles`) the targets are found a shard of
+    the damage layer at a time and the simulator keeps ``train.tile_cache`` tiles' planes."""
     repeat = params.train.damaged_tile_repeat
     grade = params.reward.target_min_grade
     per_tile = 8 if params.train.augment == "dihedral" else 1
-    variants = augment(tiles, params.train.augment)
-    out: list[Tile] = []
-    for i, tile in enumerate(tiles):  # a variant has its tile's targets
-        times = repeat if bool((tile.damage >= grade).any()) else 1
-        for v in variants[i * per_tile:(i + 1) * per_tile]:
-            out.extend([v] * times)
-    return out
+    cache: int | None = None
+    if isinstance(tiles, LazyTiles):  # a variant has its tile's targets
+        targets = tiles.layer_max("damage") >= grade
+        ids: list[str] = list(tiles.ids)
+        cache = params.train.tile_cache
+    else:
+        targets = np.array([bool((tile.damage >= grade).any()) for tile in tiles], bool)
+        ids = [tile.tile_id for tile in tiles]
+    entries = [(i, k) for i in range(len(tiles)) for k in range(per_tile)
+               for _ in range(repeat if targets[i] else 1)]
+    return TileSet(tiles, entries, cache=cache, ids=ids)
 
 
 def validation_tiles(tiles: Sequence[Tile], params: Params) -> list[Tile]:
@@ -374,6 +396,29 @@ def _imitate(model: PPO, train_tiles: Sequence[Tile], params: Params,
     return report
 
 
+def training_inputs(params: Params, root: Path) -> tuple[LazyTiles, list[Tile], PriorModel]:
+    """What the train stage trains on: the training split read lazily from its store
+    (``train.tile_cache`` tiles in memory at once), the validation tiles in memory, and the
+    damage prior fitted on the training tiles (every run: seconds, and a resumed run sees the
+    same), attached to every tile (to a training tile when it is read) for the context
+    channels.
+
+    Args:
+        params: All parameters, with the profile applied.
+        root: The repository root (the stores under ``data/tiles``).
+
+    Raises:
+        floodrl.geo.tiles.TileSetError: If a store is missing, unreadable or of another grid.
+    """
+    train_tiles = stage_inputs.open_split(params, root, "train", params.train.tile_cache)
+    val_tiles = stage_inputs.load_split(params, root, "val")
+    prior = fit_prior(params, train_tiles, val_tiles)
+    if uses_context(params.observation):
+        train_tiles = attach_prior_lazily(train_tiles, prior)
+        val_tiles = attach_prior(val_tiles, prior)
+    return train_tiles, val_tiles, prior
+
+
 def run_train(params: Params, root: Path) -> dict[str, Any]:
     """Stage ``train``: PPO on the training tiles, the best model on the validation tiles.
 
@@ -385,17 +430,11 @@ def run_train(params: Params, root: Path) -> dict[str, Any]:
     resumes).
     """
     params = apply_profile(params)
-    train_tiles = stage_inputs.load_split(params, root, "train")
-    val_tiles = stage_inputs.load_split(params, root, "val")
     # The final outputs are written aside and moved into place together at the end
     # (floodrl.io.OutputSet); the checkpoints are not part of the set.
     with staged_outputs(root, TRAIN_OUTPUTS) as out:
-        # Fitted on every run (seconds), so the stage always writes it and a resume sees the same.
-        prior = fit_prior(params, train_tiles, val_tiles)
+        train_tiles, val_tiles, prior = training_inputs(params, root)
         prior.save(out[paths.PRIOR])
-        if uses_context(params.observation):
-            train_tiles = attach_prior(train_tiles, prior)
-            val_tiles = attach_prior(val_tiles, prior)
         logged = stage_inputs.sections(
             params, ("profile", *stage_inputs.ENV_SECTIONS, "policy", "ppo", "train"))
         with stage_run("train", logged, root, params.data.scenario,

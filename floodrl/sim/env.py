@@ -252,6 +252,13 @@ class FleetSimulator:
                                        fleet.shield_horizon_decisions)
             self._shield_vector = np.empty((e, 4 * n), np.float32)
 
+    def tile_id(self, entry: int) -> str:
+        """``tile_id`` of entry ``entry`` of ``tiles`` (of a :class:`~floodrl.tile.TileSet`
+        without reading the tile)."""
+        if isinstance(self.tiles, TileSet):
+            return self.tiles.tile_id(entry)
+        return self.tiles[entry].tile_id
+
     # ---- spaces -------------------------------------------------------------------------------
     def observation_space(self) -> spaces.Dict:
         """``Dict(image=Box(0, 255, (C·N, P, P), uint8), vector=Box((4N,), float32))``."""
@@ -451,7 +458,7 @@ class FleetSimulator:
                            elapsed).astype(np.float32)
         sep_sum, sep_n, sep_min = self.sep_stats[e]
         return {
-            "tile_id": self.tiles[tile].tile_id,
+            "tile_id": self.tile_id(tile),
             "coverage": float(c[0]) / float(self.h_px * self.w_px),
             "discovery": float(c[2] + c[3]) / n_t if n_t > 0 else math.nan,
             "flood_discovery": float(c[1]) / n_f if n_f > 0 else math.nan,
@@ -538,7 +545,7 @@ class FleetCoverageEnv(gym.Env[dict[str, NDArray[Any]], NDArray[np.int64]]):
         self._done = False
         self._return = 0.0
         tile = int(self.sim.env_tile[0])
-        return self._obs(), {"tile_id": self.sim.tiles[tile].tile_id, "tile_index": tile}
+        return self._obs(), {"tile_id": self.sim.tile_id(tile), "tile_index": tile}
 
     def step(self, action: Any) -> tuple[dict[str, NDArray[Any]], float, bool, bool,
                                          dict[str, Any]]:

@@ -89,7 +89,7 @@ class BatchedFleetVecEnv(VecEnv):
             opts = self._options[i] or {}
             self.sim.reset_env(i, self._rngs[i], opts.get("tile_index"), opts.get("poses"))
             tile = int(self.sim.env_tile[i])
-            self.reset_infos[i] = {"tile_id": self.sim.tiles[tile].tile_id, "tile_index": tile}
+            self.reset_infos[i] = {"tile_id": self.sim.tile_id(tile), "tile_index": tile}
         self._reset_seeds()
         self._reset_options()
         self._returns[:] = 0.0

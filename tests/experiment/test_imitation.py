@@ -14,7 +14,7 @@ from stable_baselines3 import PPO
 
 from floodrl.config import ConfigError, Params, Ppo, Train, from_dict
 from floodrl.experiment.imitation import clone_behaviour, collect_demonstrations
-from floodrl.experiment.train import make_training_env, train_agent
+from floodrl.experiment.train import make_training_env, train_agent, training_tile_list
 from floodrl.planners.lawnmower import LawnmowerPlanner
 from floodrl.policy import FleetPolicy, policy_kwargs
 from floodrl.sim.fixtures import make_tile
@@ -145,3 +145,29 @@ def test_demonstrations_stored_at_the_input_size_give_the_same_features() -> Non
         b = extractor({"image": th.as_tensor(small.image[:5]),
                        "vector": th.as_tensor(small.vector[:5])})
     th.testing.assert_close(a, b)
+
+
+def test_demonstrations_append_in_place_and_copy_when_they_must() -> None:
+    params = _params(augment="dihedral", damaged_tile_repeat=2)
+    village, empty = make_tile("village", TILE_PX, 1), make_tile("empty", TILE_PX, 2)
+    entries = training_tile_list([village, empty], params)
+    listed = list(entries)  # the same entries as variant views: the list path
+    first = collect_demonstrations(entries, lambda bank: _Turner(), 4, params, seed=3, n_envs=2)
+    again = collect_demonstrations(listed, lambda bank: _Turner(), 4, params, seed=3, n_envs=2)
+    np.testing.assert_array_equal(first.image, again.image)
+    np.testing.assert_array_equal(first.vector, again.vector)
+    more = collect_demonstrations(entries, lambda bank: _Turner(), 2, params, seed=4, n_envs=2)
+    n, m = len(first), len(more)
+    both = first + more
+    assert both.image.base is first.image.base  # appended where the recording reserved rows
+    assert len(first) == n and both.episodes == first.episodes + more.episodes
+    np.testing.assert_array_equal(both.image, np.concatenate([again.image, more.image]))
+    np.testing.assert_array_equal(both.actions, np.concatenate([again.actions, more.actions]))
+    other = first + first  # ``first`` is no longer the latest: copied, ``both`` untouched
+    assert other.image.base is not first.image.base and len(other) == 2 * n
+    np.testing.assert_array_equal(both.image[n:], more.image)
+    np.testing.assert_array_equal(other.image[n:], again.image)
+    plain = dataclasses.replace(more, rows=None)
+    grown = plain + plain + plain  # without a reserve: one copy, then in place
+    assert len(grown) == 3 * m and grown.rows is not None and grown.rows.capacity == 4 * m
+    np.testing.assert_array_equal(grown.vector[2 * m:], more.vector)

@@ -5,9 +5,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import mlflow
+import numpy as np
+import pandas as pd
 import pytest
 import torch as th
 
+from floodrl import paths
 from floodrl.config import (
     ConfigError,
     Params,
@@ -20,16 +23,21 @@ from floodrl.config import (
     replace,
 )
 from floodrl.experiment.callbacks import MODEL_FILE, STATE_FILE
+from floodrl.experiment.prior_channels import attach_prior
 from floodrl.experiment.rollout import load_agent
 from floodrl.experiment.tracking import stage_run
 from floodrl.experiment.train import (
     LinearSchedule,
     fingerprint,
+    tiles_digest,
     train_agent,
+    training_inputs,
     training_tile_list,
     validation_tiles,
 )
 from floodrl.experiment.validation import is_better
+from floodrl.geo.tiles import LazyTiles, read_tiles, write_zarr
+from floodrl.geo.tiles import TileSet as StoredTiles
 from floodrl.planners.lawnmower import LawnmowerPlanner
 from floodrl.sim.env import FleetCoverageEnv
 from floodrl.sim.fixtures import make_tile
@@ -221,3 +229,50 @@ def test_profiles_apply_on_top_of_the_sections() -> None:
     with pytest.raises(ConfigError, match="train.total_timesteps"):
         apply_profile(replace(params, profiles={
             "paper": {"train": {"total_timesteps": 0}}}))
+
+
+def _store(tiles: list, path: Path) -> Path:  # type: ignore[type-arg]
+    """``tiles`` written as a split store (the tiles stage's writer)."""
+    layers = {name: np.stack([getattr(t, name) for t in tiles])
+              for name in ("dem", "infra", "flood", "damage", "aoi", "dem_m")}
+    table = pd.DataFrame({"tile_id": [t.tile_id for t in tiles],
+                          "x_west": [1000.0 * i for i in range(len(tiles))],
+                          "y_north": [5000.0] * len(tiles)})
+    return write_zarr(StoredTiles(layers=layers, table=table, crs="EPSG:25832",
+                                  resolution_m=2.0), path)
+
+
+def test_a_lazily_read_store_trains_on_the_same_list(tmp_path: Path,
+                                                     tiles: tuple[list, list]) -> None:  # type: ignore[type-arg]
+    train = [*tiles[0], make_tile("empty", TILE_PX, 5)]
+    lazy = LazyTiles(_store(train, tmp_path / "train.zarr"), cache=2)
+    eager = read_tiles(tmp_path / "train.zarr")
+    params = tiny_params(damaged_tile_repeat=3, tile_cache=5)
+    mine, theirs = training_tile_list(lazy, params), training_tile_list(eager, params)
+    assert len(mine) == 8 * 3 * 2 + 8 and mine.cache == 5 and theirs.cache is None
+    np.testing.assert_array_equal(mine.entries, theirs.entries)
+    assert [mine.tile_id(i) for i in range(len(mine))] == [t.tile_id for t in theirs]
+    assert lazy.reads == 0  # the targets came from shard-wise reads of the damage layer
+    assert tiles_digest(lazy) == tiles_digest(eager) == tiles_digest(train)
+    assert fingerprint(params, lazy, tiles[1]) == fingerprint(
+        replace(params, train=replace(params.train, tile_cache=64)), eager, tiles[1])
+    assert lazy.reads == 0
+
+
+def test_training_inputs_attach_the_prior_when_a_tile_is_read(tmp_path: Path) -> None:
+    train = [make_tile("village", 100, seed) for seed in (1, 2)] + [make_tile("empty", 100, 3)]
+    val = [make_tile("village", 100, 4)]
+    _store(train, tmp_path / paths.tile_store("train"))
+    _store(val, tmp_path / paths.tile_store("val"))
+    params = apply_profile(tiny_params(tile_cache=2))
+    params = replace(params, grid=replace(params.grid, tile_size_m=200.0),
+                     observation=replace(params.observation, context_window_m=600.0),
+                     baselines=replace(params.baselines, prior=replace(
+                         params.baselines.prior, max_iter=10, samples_per_stratum=200)))
+    lazy, val_tiles, prior = training_inputs(params, tmp_path)
+    assert isinstance(lazy, LazyTiles) and len(lazy) == 3 and lazy.reads == 0  # fit: its own
+    assert prior.train_tiles == [t.tile_id for t in train]
+    (expected,) = attach_prior([train[1]], prior)
+    assert expected.prior is not None and lazy[1].prior is not None
+    np.testing.assert_array_equal(lazy[1].prior, expected.prior)
+    assert val_tiles[0].prior is not None and lazy.cache == 2
