@@ -197,6 +197,7 @@ baselines:                       # baselines that know what the agent knows (fit
   prior:                         # per-pixel damage probability from the static layers
     model: hgb                   # hgb (HistGradientBoosting) | logistic
     samples_per_stratum: 3000    # pixels drawn per (tile, infra class, damaged?) stratum, weighted back
+    max_samples: 2000000         # at most this many in all (fewer per stratum above 83 tiles)
     density_radii_m: [50.0, 150.0]  # building-density windows (half-side, m)
     calibration: isotonic        # isotonic (out-of-fold, folds by tile) | none
     max_iter: 150

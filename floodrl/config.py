@@ -884,6 +884,9 @@ class PriorMap:
         model: ``hgb`` (scikit-learn HistGradientBoosting) or ``logistic`` (logistic regression).
         samples_per_stratum: Pixels drawn per (tile, infra class, damaged or not) stratum; each
             carries the weight ``stratum size / drawn`` so the fit sees the true class balance.
+        max_samples: At most this many pixels in all: with many training tiles each stratum
+            gets ``min(samples_per_stratum, max_samples // (8 · tiles))`` (8 strata a tile), so
+            the sample's memory and the fit's time stop growing with the tiles.
         density_radii_m: Half-sides of the square windows of the building-density features.
         calibration: ``isotonic`` (on out-of-fold predictions, folds grouped by tile) or ``none``.
         max_iter: Boosting iterations (``hgb``) or solver iterations (``logistic``).
@@ -892,6 +895,7 @@ class PriorMap:
 
     model: PriorModel = "hgb"
     samples_per_stratum: Annotated[Int, Field(ge=10)] = 3000
+    max_samples: Annotated[Int, Field(ge=1000)] = 2_000_000
     density_radii_m: list[PositiveFloat] = field(default_factory=lambda: [50.0, 150.0])
     calibration: Calibration = "isotonic"
     max_iter: PositiveInt = 150

@@ -9,8 +9,8 @@ reward.target_min_grade``, the same targets the discovery rate counts.
 
 The model is scikit-learn's ``HistGradientBoostingClassifier`` (or a logistic regression) fitted on
 a stratified sample of the training tiles' AOI pixels — per tile, infra class and label at most
-``samples_per_stratum`` pixels, each weighted by ``stratum size / drawn`` so the fit sees the true
-class balance — and calibrated by isotonic regression on out-of-fold predictions with the folds
+``samples_per_stratum`` pixels (fewer on many tiles, ``max_samples`` in all), each weighted by
+``stratum size / drawn`` so the fit sees the true class balance — and calibrated by isotonic regression on out-of-fold predictions with the folds
 grouped by tile. :func:`evaluate_prior` reports ROC-AUC (all pixels and building pixels only),
 Brier score and expected calibration error on other tiles (the validation split).
 
@@ -47,6 +47,7 @@ from floodrl.io import atomic_path
 from floodrl.tile import INFRA_BUILDING, INFRA_ROAD, INFRA_WATER, Tile
 
 INFRA_CLASSES = (0, INFRA_BUILDING, INFRA_ROAD, INFRA_WATER)
+N_STRATA = 2 * len(INFRA_CLASSES)  # per tile: infra class × damaged or not
 # Types a prior file may hold beyond skops' defaults (checked before anything is built): the
 # trees of HistGradientBoostingClassifier and the dtype SimpleImputer keeps.
 TRUSTED_TYPES = ["sklearn.ensemble._hist_gradient_boosting.predictor.TreePredictor",
@@ -148,9 +149,11 @@ def damage_labels(tile: Tile, min_grade: int) -> NDArray[np.bool_]:
     return (tile.damage >= min_grade).ravel()
 
 
-def _sample_tile(tile: Tile, config: PriorMap, min_grade: int, rng: np.random.Generator
-                 ) -> tuple[NDArray[np.float32], NDArray[np.bool_], NDArray[np.float64]]:
-    """Stratified weighted sample of one tile's AOI pixels: features, labels, weights."""
+def _sample_tile(tile: Tile, config: PriorMap, min_grade: int, rng: np.random.Generator,
+                 per_stratum: int) -> tuple[NDArray[np.float32], NDArray[np.bool_],
+                                            NDArray[np.float64]]:
+    """Stratified weighted sample of one tile's AOI pixels (at most ``per_stratum`` of each
+    stratum): features, labels, weights."""
     feats = tile_features(tile, config)
     labels = damage_labels(tile, min_grade)
     inside = (tile.aoi > 0).ravel()
@@ -162,7 +165,7 @@ def _sample_tile(tile: Tile, config: PriorMap, min_grade: int, rng: np.random.Ge
             idx = np.flatnonzero(inside & (infra == c) & (labels == label))
             if idx.size == 0:
                 continue
-            take = min(idx.size, config.samples_per_stratum)
+            take = min(idx.size, per_stratum)
             chosen = rng.choice(idx, size=take, replace=False) if take < idx.size else idx
             picks.append(chosen)
             weights.append(np.full(take, idx.size / take))
@@ -329,11 +332,13 @@ def fit_prior_model(train_tiles: Sequence[Tile], config: PriorMap, min_grade: in
     if not train_tiles:
         raise ValueError("prior model: no training tiles")
     rng = np.random.default_rng(seed)
+    per_stratum = min(config.samples_per_stratum,
+                      max(1, config.max_samples // (N_STRATA * len(train_tiles))))
     xs, ys, ws, groups = [], [], [], []
     ids: list[str] = []  # read once: the tiles may be read lazily from their store
     for g, tile in enumerate(train_tiles):
         ids.append(tile.tile_id)
-        x, y, w = _sample_tile(tile, config, min_grade, rng)
+        x, y, w = _sample_tile(tile, config, min_grade, rng, per_stratum)
         xs.append(x)
         ys.append(y)
         ws.append(w)
@@ -354,6 +359,7 @@ def fit_prior_model(train_tiles: Sequence[Tile], config: PriorMap, min_grade: in
     report: dict[str, Any] = {
         "n_train_tiles": len(train_tiles),
         "n_samples": int(len(y_all)),
+        "samples_per_stratum": per_stratum,
         "n_positive_samples": int(y_all.sum()),
         "base_rate": float(np.sum(w_all * y_all) / np.sum(w_all)),
         "features": [names[i] for i in columns],

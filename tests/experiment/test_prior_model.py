@@ -153,3 +153,17 @@ def test_a_crafted_prior_file_runs_no_code(tmp_path: Path) -> None:
     assert not marker.exists()
     skops.io.load(crafted, trusted=skops.io.get_untrusted_types(file=crafted))
     assert marker.exists()  # the payload is live: trusting its type would have run it
+
+
+def test_max_samples_caps_the_sample_on_many_tiles() -> None:
+    tiles = [_tile(s) for s in range(6)]
+    config = dataclasses.replace(CONFIG, model="logistic", calibration="none", max_iter=50)
+    full = fit_prior_model(tiles, config, seed=0)
+    assert full.report["samples_per_stratum"] == 400  # 6 tiles × 8 × 400 < 2,000,000: unchanged
+    same = fit_prior_model(tiles, dataclasses.replace(config, max_samples=6 * 8 * 400), seed=0)
+    np.testing.assert_array_equal(same.predict_map(tiles[0]), full.predict_map(tiles[0]))
+    capped = fit_prior_model(tiles, dataclasses.replace(config, max_samples=6 * 8 * 50), seed=0)
+    assert capped.report["samples_per_stratum"] == 50
+    assert capped.report["n_samples"] <= 6 * 8 * 50 < full.report["n_samples"]
+    # Weighted back to the strata's sizes: the base rate is the tiles', capped or not.
+    assert capped.report["base_rate"] == pytest.approx(full.report["base_rate"], rel=1e-9)
