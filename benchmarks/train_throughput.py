@@ -1,4 +1,4 @@
-"""Training throughput of the default PPO loop, split by phase, and its memory (not a timed test).
+"""Training throughput of the default PPO loop, split by phase (not a timed test).
 
 Definitions:
 
@@ -39,24 +39,15 @@ the image) on the same environment with the same PPO settings. ``--candidates`` 
 speed-ups prototyped here (monkeypatches and subclasses, nothing in ``floodrl`` changed), each
 beside the default measured in the same run; ``--profile`` prints a cProfile of the default loop.
 
-Memory (``--memory-tiles 1000``): for each ``--memory-points`` count ``n`` of training tiles a
-fresh subprocess builds the train stage's data path as ``run_train`` does today (training and 4
-validation tiles with the prior fitted on the training tiles and attached; the imitation's
-demonstrations with the 4-env bank over every dihedral variant, 160 teacher episodes and 3
-DAgger rounds of 80, flown by a cheap stand-in teacher since the planner's memory does not grow
-with tiles; the training env over ``training_tile_list``; PPO with one rollout and one update)
-and reports its peak resident memory (``ru_maxrss``). Counts whose extrapolated peak exceeds
-``--memory-cap-gb`` are skipped, and the figure at ``--memory-tiles`` is extrapolated linearly
-from the measured points (and labelled so) unless it was measured.
+The train stage's memory on many training tiles is ``benchmarks/train_memory.py``'s (measured on
+a tile store of 1,000 training tiles, beside 10).
 
 Usage::
 
     python benchmarks/train_throughput.py [--rounds 4] [--no-reference]
         [--candidates all] [--candidate-rounds 3] [--profile]
-    python benchmarks/train_throughput.py --memory-tiles 1000 [--memory-points 25,50,100]
 
-The last line is ``train decisions/s: <N>``, or in the memory mode
-``train peak RSS GB at 1000 tiles: <M>``.
+The last line is ``train decisions/s: <N>``.
 
 Findings (2-core shared machine, 2026-12, 1-minute load 1.0-1.6 with this run; the gains are
 ratios to a default interleaved beside each candidate, which spread by about ±10 % run to run):
@@ -75,11 +66,9 @@ ratios to a default interleaved beside each candidate, which spread by about ±1
 * Together: ``combined`` (all that keep the computation) x1.96-2.18 (351-488/s);
   ``combined+crop_32`` x2.64-2.73 (543-563/s); ``combined+crop_32+epochs_2`` x2.72-2.98
   (573-652/s). After them the update is 53-64 % of the time, most of it convolution backward.
-* Memory: 1.67 GB + 128 MB per training tile (30 % with damage) measured at 10, 20, 40 tiles,
-  129 GB extrapolated to 1,000: the dihedral variants materialised twice (the imitation's and
-  the training env's ``training_tile_list``, 21 + 22 MB), the training simulator's own copy of
-  every list entry's layers (damaged tiles 4 times, 26 MB), the imitation's 4-env bank with a
-  copy per env of every variant (52 MB).
+* Memory (before the tiles were read lazily and their variants viewed, 2026-12): 1.67 GB +
+  128 MB per training tile, the variants materialised and copied per simulator; now
+  ``benchmarks/train_memory.py``.
 """
 
 from __future__ import annotations
@@ -93,11 +82,8 @@ import argparse  # noqa: E402
 import cProfile  # noqa: E402
 import dataclasses  # noqa: E402
 import io  # noqa: E402
-import json  # noqa: E402
 import pstats  # noqa: E402
 import resource  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable, Sequence  # noqa: E402
 from concurrent.futures import ThreadPoolExecutor  # noqa: E402
@@ -123,16 +109,13 @@ from floodrl.experiment.callbacks import (  # noqa: E402
     EpisodeMetricsCallback,
     ProgressCallback,
 )
-from floodrl.experiment.imitation import collect_demonstrations  # noqa: E402
 from floodrl.experiment.prior_channels import attach_prior, fit_prior, uses_context  # noqa: E402
-from floodrl.experiment.prior_model import static_layers  # noqa: E402
 from floodrl.experiment.tracking import MlflowWriter  # noqa: E402
 from floodrl.experiment.train import (  # noqa: E402
     make_training_env,
     select_device,
     set_torch_threads,
     training_tile_list,
-    validation_tiles,
 )
 from floodrl.policy import FleetPolicy, LateFusionExtractor, policy_kwargs  # noqa: E402
 from floodrl.sim import kernels  # noqa: E402
@@ -185,17 +168,6 @@ def load_average() -> float:
     return os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
 
 
-def available_gb() -> float:
-    """``MemAvailable`` of ``/proc/meminfo``, GB (infinite where there is none)."""
-    try:
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemAvailable:"):
-                return int(line.split()[1]) * 1024 / 1e9
-    except OSError:
-        pass
-    return float("inf")
-
-
 def peak_rss_gb() -> float:
     """Peak resident memory of this process so far, GB (``ru_maxrss`` is KiB on Linux)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9
@@ -218,21 +190,6 @@ def with_prior(params: Params, train: Sequence[Tile], others: Sequence[Sequence[
     if not uses_context(params.observation):
         return list(train), [list(o) for o in others], fit_s
     return attach_prior(train, prior), [attach_prior(o, prior) for o in others], fit_s
-
-
-def copies(tiles: Sequence[Tile], n: int, tag: str) -> list[Tile]:
-    """``n`` tiles cycling through ``tiles``, each with its own id and its own arrays (so they
-    take the memory ``n`` distinct tiles read from the Zarr stores would)."""
-    out = []
-    for i in range(n):
-        tile = tiles[i % len(tiles)]
-        arrays = {name: np.array(getattr(tile, name)) for name in
-                  ("dem", "infra", "flood", "damage", "aoi")}
-        out.append(dataclasses.replace(
-            tile, tile_id=f"{tag}{i}", **arrays,
-            dem_m=None if tile.dem_m is None else np.array(tile.dem_m),
-            prior=None if tile.prior is None else np.array(tile.prior)))
-    return out
 
 
 # ---- candidate speed-ups (prototypes) ----------------------------------------------------------
@@ -653,146 +610,6 @@ def throughput(args: argparse.Namespace) -> None:
     print(f"train decisions/s: {default.rate:.0f}")
 
 
-# ---- memory -----------------------------------------------------------------------------------
-class StraightTeacher:
-    """A stand-in for the greedy teacher with SB3's batched ``predict``: every drone flies
-    straight. The memory the imitation holds (its env bank over every distinct tile variant and
-    the recorded demonstrations) does not depend on who labels the decisions."""
-
-    def __init__(self, bank: Sequence[Any]) -> None:
-        self.n_drones = bank[0].sim.n_drones
-
-    def predict(self, obs: dict[str, np.ndarray], state: Any = None, episode_start: Any = None,
-                deterministic: bool = True) -> tuple[np.ndarray, Any]:
-        """Action 1 (straight) for every drone of every env."""
-        return np.ones((len(obs["vector"]), self.n_drones), np.int64), state
-
-
-def memory_child(n_tiles: int, damaged_share: float) -> dict[str, Any]:
-    """The train stage's data path on ``n_tiles`` training tiles; peak RSS after each part."""
-    params = apply_profile(load_params(ROOT / "params.yaml"))
-    cfg = params.train
-    set_torch_threads(cfg.torch_threads)
-    peaks: dict[str, float] = {"imports": peak_rss_gb()}
-    n_damaged = round(n_tiles * damaged_share)
-    scenes = base_tiles(4, 4, seed=0)
-    train = (copies(scenes[:4], n_damaged, "train-d") +
-             copies(scenes[4:], n_tiles - n_damaged, "train-e"))
-    val = copies(scenes[:2], 2, "val-d") + copies(scenes[4:6], 2, "val-e")
-    del scenes
-    peaks["tiles"] = peak_rss_gb()
-    t0 = time.perf_counter()
-    # Fitted on every training tile, as run_train does; the maps are predicted once per scene
-    # (the copies share a scene's layers) and copied into every tile.
-    prior = fit_prior(params, train, [])
-    fit_s = time.perf_counter() - t0
-    maps: dict[bytes, np.ndarray] = {}
-
-    def attach(tile: Tile) -> Tile:
-        key = tile.infra.tobytes() + tile.dem.tobytes()
-        if key not in maps:
-            maps[key] = prior.predict_map(static_layers(tile))
-        return dataclasses.replace(tile, prior=np.array(maps[key]))
-
-    train = [attach(t) for t in train]
-    val = [attach(t) for t in val]
-    peaks["prior"] = peak_rss_gb()
-    val_variants = validation_tiles(val, params)
-    tiles = training_tile_list(train, params)
-    peaks["augment"] = peak_rss_gb()
-    env = make_training_env(train, params, cfg.seed)
-    venv = VecNormalize(env, norm_obs=False, norm_reward=True, gamma=params.ppo.gamma)
-    model = PPO(FleetPolicy, venv, seed=cfg.seed, device="cpu", verbose=0,
-                policy_kwargs=policy_kwargs(params.policy.arch),
-                **{k: v for k, v in as_dict(params.ppo).items()
-                   if k not in ("normalize_reward", "lr_schedule")})
-    peaks["train env"] = peak_rss_gb()
-    extractor = model.policy.features_extractor
-    assert isinstance(extractor, LateFusionExtractor)
-    if cfg.imitation != "none":
-        demos = collect_demonstrations(tiles, StraightTeacher, cfg.imitation_episodes, params,
-                                       cfg.seed, resample=extractor.resample)
-        for round_ in range(cfg.dagger_rounds):
-            demos = demos + collect_demonstrations(tiles, StraightTeacher, cfg.dagger_episodes,
-                                                   params, cfg.seed + 1 + round_,
-                                                   resample=extractor.resample)
-        peaks["imitation"] = peak_rss_gb()
-    model.set_logger(Logger(None, []))
-    model.learn(model.n_steps * model.n_envs)
-    peaks["ppo rollout+update"] = peak_rss_gb()
-    return {"n_tiles": n_tiles, "n_damaged": n_damaged, "variants": len(tiles),
-            "distinct_variants": len({t.tile_id for t in tiles}),
-            "val_variants": len(val_variants), "fit_s": round(fit_s, 1),
-            "seconds": round(time.perf_counter() - t0, 1), "peaks_gb": peaks}
-
-
-def memory(args: argparse.Namespace) -> None:
-    """Peak RSS of the train stage's data path at several tile counts, each in a subprocess."""
-    points = sorted(int(p) for p in args.memory_points.split(","))
-    print(f"load average at start: {' '.join(f'{x:.2f}' for x in os.getloadavg())}; "
-          f"damaged share {args.damaged_share}; cap {args.memory_cap_gb} GB")
-    measured: list[tuple[int, float]] = []
-    rows: list[dict[str, Any]] = []
-    for n in points:
-        if len(measured) >= 2:
-            (n0, g0), (n1, g1) = measured[-2:]
-            guess = g1 + (g1 - g0) / (n1 - n0) * (n - n1)
-        elif measured:
-            guess = measured[0][1] * n / measured[0][0]
-        else:
-            guess = 0.0
-        if guess > args.memory_cap_gb:
-            print(f"{n} tiles: skipped (about {guess:.1f} GB expected, over the cap)")
-            continue
-        free = available_gb()
-        if guess + 2.0 > free:
-            print(f"{n} tiles: skipped (about {guess:.1f} GB expected, {free:.1f} GB available)")
-            continue
-        proc = subprocess.run(
-            [sys.executable, __file__, "--memory-child", str(n),
-             "--damaged-share", str(args.damaged_share)],
-            capture_output=True, text=True, env=os.environ | {"PYTHONPATH": str(ROOT)},
-            check=False)
-        if proc.returncode != 0:
-            raise SystemExit(f"memory child ({n} tiles) failed:\n{proc.stderr[-3000:]}")
-        row = json.loads(proc.stdout.strip().splitlines()[-1])
-        peak = max(row["peaks_gb"].values())
-        measured.append((n, peak))
-        rows.append(row)
-        parts = ", ".join(f"{k} {v:.2f}" for k, v in row["peaks_gb"].items())
-        print(f"{n} tiles ({row['n_damaged']} with damage, {row['variants']} in "
-              f"training_tile_list, {row['distinct_variants']} distinct): peak RSS {peak:.2f} GB "
-              f"(running peak after: {parts}; {row['seconds']:.0f} s, prior fit "
-              f"{row['fit_s']:.0f} s)")
-    if not measured:
-        raise SystemExit("memory: no point measured (lower --memory-points or raise the cap)")
-    if len(rows) > 1:
-        # What each part adds per training tile: growth of the running peak after each part
-        # between the smallest and the largest count measured.
-        lo, hi = rows[0], rows[-1]
-        span = hi["n_tiles"] - lo["n_tiles"]
-        before = 0.0
-        parts = []
-        for key, value in hi["peaks_gb"].items():
-            grown = (value - lo["peaks_gb"][key]) / span * 1000
-            parts.append(f"{key} {grown - before:+.1f}")
-            before = grown
-        print(f"MB per training tile by part ({lo['n_tiles']} -> {hi['n_tiles']} tiles): "
-              f"{', '.join(parts)}")
-    target = args.memory_tiles
-    exact = dict(measured)
-    if target in exact:
-        print(f"train peak RSS GB at {target} tiles: {exact[target]:.2f}")
-        return
-    ns = np.array([n for n, _ in measured], float)
-    gbs = np.array([g for _, g in measured], float)
-    slope, intercept = np.polyfit(ns, gbs, 1) if len(ns) > 1 else (gbs[0] / ns[0], 0.0)
-    print(f"linear fit: {intercept:.2f} GB + {slope * 1000:.1f} MB per training tile "
-          f"(from {len(ns)} measured points)")
-    print(f"EXTRAPOLATED (not measured) from {', '.join(str(n) for n, _ in measured)} tiles")
-    print(f"train peak RSS GB at {target} tiles: {intercept + slope * target:.1f}")
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=4,
@@ -808,31 +625,15 @@ def main() -> None:
     parser.add_argument("--tiles", type=int, default=8, help="distinct training tiles")
     parser.add_argument("--n-steps", type=int, default=0,
                         help="override ppo.n_steps (smoke tests only: not the default loop)")
-    parser.add_argument("--damaged-share", type=float, default=None,
-                        help="share of training tiles with damage (villages; the rest empty); "
-                             "default 0.5, in the memory mode 0.3 (300 of 1,000, the study "
-                             "scale)")
+    parser.add_argument("--damaged-share", type=float, default=0.5,
+                        help="share of training tiles with damage (villages; the rest empty)")
     parser.add_argument("--check", action="store_true",
                         help="check that the rollout prototypes give the default's rollouts")
     parser.add_argument("--profile", action="store_true",
                         help="cProfile the default loop's timed run")
     parser.add_argument("--profile-rows", type=int, default=25)
-    parser.add_argument("--memory-tiles", type=int, default=0,
-                        help="memory mode: report the train stage's peak RSS at this many tiles")
-    parser.add_argument("--memory-points", default="10,20,40",
-                        help="tile counts measured in the memory mode (one subprocess each)")
-    parser.add_argument("--memory-cap-gb", type=float, default=8.0,
-                        help="skip counts expected above this peak RSS")
-    parser.add_argument("--memory-child", type=int, default=0, help=argparse.SUPPRESS)
     args = parser.parse_args()
-    if args.damaged_share is None:
-        args.damaged_share = 0.3 if (args.memory_tiles or args.memory_child) else 0.5
-    if args.memory_child:
-        print(json.dumps(memory_child(args.memory_child, args.damaged_share)))
-    elif args.memory_tiles:
-        memory(args)
-    else:
-        throughput(args)
+    throughput(args)
 
 
 if __name__ == "__main__":

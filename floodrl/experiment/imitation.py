@@ -173,7 +173,7 @@ def collect_demonstrations(tiles: Sequence[Tile], teacher: Teacher, n_episodes: 
         raise ValueError("imitation: needs at least one tile and one episode")
     started = time.perf_counter()
     n_envs = max(1, min(n_envs, n_episodes))
-    distinct, weights = _distinct(tiles)
+    distinct, weights = distinct_tiles(tiles)
     bank = [FleetCoverageEnv(distinct, fleet=params.fleet, sensor=params.sensor,
                              observation=params.observation, reward=params.reward,
                              spawn=params.spawn, spawn_mode=params.spawn.train)
@@ -222,7 +222,7 @@ def collect_demonstrations(tiles: Sequence[Tile], teacher: Teacher, n_episodes: 
     return demos
 
 
-def _distinct(tiles: Sequence[Tile]) -> tuple[Sequence[Tile], NDArray[np.float64]]:
+def distinct_tiles(tiles: Sequence[Tile]) -> tuple[Sequence[Tile], NDArray[np.float64]]:
     """The distinct tiles of ``tiles`` (by ``tile_id``, in order of first appearance) and the
     share of ``tiles`` each is; a :class:`~floodrl.tile.TileSet` gives a set of its distinct
     entries over the same stored tiles (none of them read)."""

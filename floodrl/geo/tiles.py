@@ -14,6 +14,9 @@ checks the store against it before reading (:func:`verify_store`): a deleted, tr
 or stray file is a one-line :class:`TileSetError` naming the store, the array and the file. A
 store without a manifest (written before floodrl wrote them) is refused the same way: ``dvc repro
 tiles`` rewrites it (the stage depends on this module, so DVC re-runs it after an upgrade).
+
+:class:`LazyTiles` reads a split one tile at a time instead (the ``train`` stage's training split,
+whose tiles need not all fit in memory), with the same checks.
 """
 
 from __future__ import annotations
