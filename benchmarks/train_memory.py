@@ -23,8 +23,8 @@ path on that store with ``params.yaml`` (its profile applied):
 The teacher is a stand-in that flies straight (``--teacher straight``, the default): who labels
 the decisions changes neither the demonstrations' size nor the tiles the bank reads, and the
 greedy planner's own state does not grow with tiles; ``--teacher greedy`` flies the real one
-(minutes more). The peak resident memory (``ru_maxrss``) is read at the boundaries of the parts,
-so the growth each part adds is printed beside the total.
+(minutes more). The child's peak resident memory (``VmHWM``, :func:`peak_rss_gb`) is read at the
+boundaries of the parts, so the growth each part adds is printed beside the total.
 
 Usage::
 
@@ -71,7 +71,19 @@ GOAL_GB = 3.0
 
 
 def peak_rss_gb() -> float:
-    """Peak resident memory of this process so far, GB (``ru_maxrss`` is KiB on Linux)."""
+    """Peak resident memory of this process so far, GB: ``VmHWM`` of ``/proc/self/status``.
+
+    ``ru_maxrss`` would be wrong here: Linux carries the high-water mark of the address space a
+    process had before ``execve`` into it, so a child started by this driver would report the
+    driver's peak (with its store-writing buffers) as its own. ``ru_maxrss`` (KiB) is the
+    fallback where there is no ``/proc``.
+    """
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) * 1024 / 1e9
+    except OSError:
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9
 
 
