@@ -10,9 +10,10 @@ reward.target_min_grade``, the same targets the discovery rate counts.
 The model is scikit-learn's ``HistGradientBoostingClassifier`` (or a logistic regression) fitted on
 a stratified sample of the training tiles' AOI pixels — per tile, infra class and label at most
 ``samples_per_stratum`` pixels (fewer on many tiles, ``max_samples`` in all), each weighted by
-``stratum size / drawn`` so the fit sees the true class balance — and calibrated by isotonic regression on out-of-fold predictions with the folds
-grouped by tile. :func:`evaluate_prior` reports ROC-AUC (all pixels and building pixels only),
-Brier score and expected calibration error on other tiles (the validation split).
+``stratum size / drawn`` so the fit sees the true class balance — and calibrated by isotonic
+regression on out-of-fold predictions with the folds grouped by tile. :func:`evaluate_prior`
+reports ROC-AUC (all pixels and building pixels only), Brier score and expected calibration error
+on other tiles (the validation split).
 
 :meth:`PriorModel.save` writes the fitted estimators with skops (``skops.io``, a zip of JSON and
 ``.npy`` arrays, not a pickle) and the rest of the model as JSON beside them;
