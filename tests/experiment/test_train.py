@@ -29,6 +29,7 @@ from floodrl.experiment.tracking import stage_run
 from floodrl.experiment.train import (
     LinearSchedule,
     fingerprint,
+    make_training_env,
     tiles_digest,
     train_agent,
     training_inputs,
@@ -257,6 +258,23 @@ def test_a_lazily_read_store_trains_on_the_same_list(tmp_path: Path,
     assert fingerprint(params, lazy, tiles[1]) == fingerprint(
         replace(params, train=replace(params.train, tile_cache=64)), eager, tiles[1])
     assert lazy.reads == 0
+    # The training env over the lazy list (2 envs, 2 slots for 3 tiles: tiles read as drawn)
+    # flies what the env over the tiles in memory flies.
+    params = replace(params, train=replace(params.train, tile_cache=1, n_envs=2))
+    a = make_training_env(lazy, params, seed=3)
+    b = make_training_env(eager, params, seed=3)
+    oa, ob = a.reset(), b.reset()
+    ended = 0
+    for step in range(80):
+        action = np.full((2, params.fleet.n_drones), step % 3)
+        oa, ra, da, ia = a.step(action)
+        ob, rb, db, ib = b.step(action)
+        np.testing.assert_array_equal(oa["image"], ob["image"])
+        np.testing.assert_array_equal(ra, rb)
+        ids = [[i.get("metrics", {}).get("tile_id") for i in infos] for infos in (ia, ib)]
+        assert ids[0] == ids[1]
+        ended += sum(i is not None for i in ids[0])
+    assert ended > 0 and lazy.reads > 3  # the tiles were read again when an env drew one no slot held
 
 
 def test_training_inputs_attach_the_prior_when_a_tile_is_read(tmp_path: Path) -> None:
