@@ -148,6 +148,7 @@ train:
   exit_epochs: 3                 #   at exit_lr); each round validated (0 = none)
   exit_lr: 0.0003
   torch_threads: 0               # 0 = one per core (OpenMP waits passively, see floodrl.experiment)
+  tile_cache: 64                 # training tiles held in memory at once (~5 MB each), read from the store as drawn
   device: auto                   # auto (CUDA when present) | cpu | cuda
   eval_every_steps: 20000        # validation on the val tiles (test spawn); best model kept
   eval_seeds: 2                  # episodes per val tile (and variant) per validation
@@ -203,6 +204,7 @@ baselines:                       # baselines that know what the agent knows (fit
   prior:                         # per-pixel damage probability from the static layers
     model: hgb                   # hgb (HistGradientBoosting) | logistic
     samples_per_stratum: 3000    # pixels drawn per (tile, infra class, damaged?) stratum, weighted back
+    max_samples: 2000000         # at most this many in all (fewer per stratum above 83 tiles)
     density_radii_m: [50.0, 150.0]  # building-density windows (half-side, m)
     calibration: isotonic        # isotonic (out-of-fold, folds by tile) | none
     max_iter: 150

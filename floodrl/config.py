@@ -676,6 +676,10 @@ class Train:
             policy and the shared feature extractor frozen), so that the first updates of a
             cloned policy do not follow the advantages of an untrained critic.
         torch_threads: Threads torch may use; 0 = one per CPU core.
+        tile_cache: Training tiles the train stage holds in memory at once (read from the
+            store when an episode draws one, the least recently used dropped; each costs
+            about 5 MB: layers, prior map and the simulator's planes). At least the number of
+            training tiles keeps all of them, read once; what is learned does not depend on it.
         device: ``auto`` (CUDA when present), ``cpu`` or ``cuda``.
         eval_every_steps: Validation every this many decisions; the best model is kept.
         eval_seeds: Episodes per validation tile at each validation.
@@ -711,6 +715,7 @@ class Train:
     exit_lr: PositiveFloat = 3e-4
     critic_warmup_steps: NonNegativeInt = 0
     torch_threads: NonNegativeInt = 0
+    tile_cache: PositiveInt = 64
     device: Device = "auto"
     eval_every_steps: PositiveInt = 20_000
     eval_seeds: PositiveInt = 2
@@ -924,6 +929,9 @@ class PriorMap:
         model: ``hgb`` (scikit-learn HistGradientBoosting) or ``logistic`` (logistic regression).
         samples_per_stratum: Pixels drawn per (tile, infra class, damaged or not) stratum; each
             carries the weight ``stratum size / drawn`` so the fit sees the true class balance.
+        max_samples: At most this many pixels in all: with many training tiles each stratum
+            gets ``min(samples_per_stratum, max_samples // (8 · tiles))`` (8 strata a tile), so
+            the sample's memory and the fit's time stop growing with the tiles.
         density_radii_m: Half-sides of the square windows of the building-density features.
         calibration: ``isotonic`` (on out-of-fold predictions, folds grouped by tile) or ``none``.
         max_iter: Boosting iterations (``hgb``) or solver iterations (``logistic``).
@@ -932,6 +940,7 @@ class PriorMap:
 
     model: PriorModel = "hgb"
     samples_per_stratum: Annotated[Int, Field(ge=10)] = 3000
+    max_samples: Annotated[Int, Field(ge=1000)] = 2_000_000
     density_radii_m: list[PositiveFloat] = field(default_factory=lambda: [50.0, 150.0])
     calibration: Calibration = "isotonic"
     max_iter: PositiveInt = 150

@@ -25,7 +25,6 @@ environment (the tile it plays and the map size).
 from __future__ import annotations
 
 import time
-from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -36,7 +35,7 @@ from numpy.typing import NDArray
 from tqdm import tqdm
 
 from floodrl.config import Params, replace
-from floodrl.experiment.imitation import Demonstrations, Teacher
+from floodrl.experiment.imitation import Demonstrations, Teacher, distinct_tiles
 from floodrl.sim.env import FleetSimulator
 from floodrl.tile import Tile
 
@@ -90,17 +89,6 @@ class SearchResult:
     lengths: NDArray[np.int64]
 
 
-def _tile_weights(tiles: Sequence[Tile]) -> tuple[list[Tile], NDArray[np.float64]]:
-    """The distinct tiles (first of each ``tile_id``) and their draw probabilities (the
-    repetition counts, as :func:`floodrl.experiment.train.training_tile_list` repeats)."""
-    first: dict[str, Tile] = {}
-    for tile in tiles:
-        first.setdefault(tile.tile_id, tile)
-    counts = Counter(tile.tile_id for tile in tiles)
-    weights = np.array([counts[tile_id] for tile_id in first], np.float64)
-    return list(first.values()), weights / weights.sum()
-
-
 def best_of_k(policy: Any, teacher: Teacher, tiles: Sequence[Tile], params: Params,
               n_starts: int, k: int, seed: int, group: int = 8,
               resample: Callable[[th.Tensor], th.Tensor] | None = None,
@@ -129,7 +117,7 @@ def best_of_k(policy: Any, teacher: Teacher, tiles: Sequence[Tile], params: Para
     """
     if not tiles or n_starts < 1 or k < 1:
         raise ValueError("expert iteration: needs tiles, at least one start and one sample")
-    distinct, weights = _tile_weights(tiles)
+    distinct, weights = distinct_tiles(tiles)
     fleet = params.fleet
     if fleet.safety_shield and params.train.shield != "env":
         fleet = replace(fleet, safety_shield=False)
