@@ -205,14 +205,14 @@ def _fly(sim: FleetSimulator, controller: Any, policy: Any, seeds: NDArray[np.in
                      else obs["image"])
         live = np.flatnonzero(~done)
         flown += live.size
-        for e in live:
-            flights[e].append((image[e].copy(), obs["vector"][e].copy(), actions[e].copy()))
+        for i in live:
+            flights[i].append((image[i].copy(), obs["vector"][i].copy(), actions[i].copy()))
         obs = sim.empty_obs(n_env)
         rewards, terminated, truncated = sim.step(actions, obs["image"], obs["vector"])
         returns[live] += rewards[live]
         finished = (terminated | truncated) & ~done
         done |= finished
-        for e in np.flatnonzero(finished):
+        for i in np.flatnonzero(finished):
             # A finished env flies on from a fresh start until all are done; it is ignored.
-            sim.reset_env(int(e), np.random.default_rng(int(env_seed[e])), int(env_tile[e]))
+            sim.reset_env(int(i), np.random.default_rng(int(env_seed[i])), int(env_tile[i]))
     return returns, flights, flown
