@@ -65,13 +65,15 @@ def run_fetch(params: Params, root: Path, progress: bool = True) -> SourceManife
 
 def _check_outside(files: dict[str, Any], key: str, root: Path, folder: Path) -> None:
     """Refuse a given file inside ``folder``, which the stage replaces whole."""
-    for name, value in files.items():
-        if value is None:
-            continue
-        path = Path(value) if Path(value).is_absolute() else root / value
-        if path.resolve().is_relative_to(folder.resolve()):
-            raise SourceError(f"{value}: file given as {key}.{name} lies inside {folder}, which "
-                              "the fetch stage replaces; move it elsewhere")
+    for name, given in files.items():
+        # data.local.ems is a list of products; osm and dem one path each.
+        for value in (given if isinstance(given, list) else [given]):
+            if value is None:
+                continue
+            path = Path(value) if Path(value).is_absolute() else root / value
+            if path.resolve().is_relative_to(folder.resolve()):
+                raise SourceError(f"{value}: file given as {key}.{name} lies inside {folder}, "
+                                  "which the fetch stage replaces; move it elsewhere")
 
 
 def _relocated(manifest: SourceManifest, staged: Path, final: Path) -> SourceManifest:
