@@ -150,7 +150,7 @@ train:
   torch_threads: 0               # 0 = one per core (OpenMP waits passively, see floodrl.experiment)
   tile_cache: 64                 # training tiles held in memory at once (~5 MB each), read from the store as drawn
   device: auto                   # auto (CUDA when present) | cpu | cuda
-  eval_every_steps: 20000        # validation on the val tiles (test spawn); best model kept
+  eval_every_steps: 2048         # validation on the val tiles (test spawn); best model kept
   eval_seeds: 2                  # episodes per val tile (and variant) per validation
   max_crash_rate: 0.05           # a validation above this crash rate is not "best" if any is below
   max_coverage_deficit: 0.02     # ...nor one covering > 2 points less than the Lawnmower on val

@@ -153,7 +153,8 @@ class ProgressCallback(BaseCallback):
     """A tqdm bar on stderr over the run's decisions, showing the last validation.
 
     Args:
-        total: Decisions of the whole run (a resumed run's bar starts where it stopped).
+        total: Decisions the run will have made at its end (whole rollouts; a resumed run's bar
+            starts where it stopped).
         enabled: Draw the bar (``train.progress_bar``).
     """
 
@@ -166,6 +167,7 @@ class ProgressCallback(BaseCallback):
     def _on_training_start(self) -> None:
         self.bar = tqdm(total=self.total, initial=self.num_timesteps, unit="step",
                         desc="train", file=sys.stderr, dynamic_ncols=True, mininterval=2.0,
+                        smoothing=0.0,  # the mean rate: the first steps include compilation
                         disable=not self.enabled)
 
     def _on_step(self) -> bool:

@@ -315,7 +315,11 @@ def train_agent(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params: 
         log_metrics({f"val_lawnmower/{k}": v for k, v in state["baseline"].items()}, step=0)
 
     clock = ClockCallback(before_s=state["wall_s_before"])
-    progress = ProgressCallback(cfg.total_timesteps, enabled=cfg.progress_bar)
+    remaining = cfg.total_timesteps - int(model.num_timesteps)
+    # SB3 stops at the first whole rollout at or past the total: the bar's total is that step.
+    rollout = params.ppo.n_steps * cfg.n_envs
+    planned = int(model.num_timesteps) + max(0, -(-remaining // rollout)) * rollout
+    progress = ProgressCallback(planned, enabled=cfg.progress_bar)
     keep_best = KeepBestCallback(checkpoint_dir, state, cfg.max_crash_rate,
                                  coverage_floor(state.get("baseline"), cfg.max_coverage_deficit))
     validation = ValidationCallback(val_tiles, params, state, clock, callback_after_eval=keep_best,
@@ -329,7 +333,6 @@ def train_agent(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params: 
     if after is not None:
         chain.append(after)
     callbacks = CallbackList(chain)
-    remaining = cfg.total_timesteps - int(model.num_timesteps)
     t0 = time.monotonic()
     if resuming:
         # Last, as PPO.load reseeded every generator: the run continues where it stopped.
