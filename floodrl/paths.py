@@ -34,6 +34,7 @@ CHECKPOINTS = MODELS_DIR / "checkpoints"
 BASELINES_DIR = MODELS_DIR / "baselines"
 TRAIN_HISTORY = Path("reports/train/history.csv")
 TRAIN_METRICS = Path("reports/train/metrics.json")
+DIAGNOSIS = Path("reports/train/diagnosis.json")  # pipeline/diagnose.py (no DVC stage)
 EPISODES = Path("reports/eval/episodes.csv")
 CURVES = Path("reports/eval/curves.npz")
 DISCOVERY_CURVE = Path("reports/eval/discovery_curve.csv")

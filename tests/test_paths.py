@@ -18,6 +18,7 @@ UNDECLARED = {
     paths.HPO_DIR,  # the search's own folder: its study and trial work folders follow
     paths.HPO_DB,  # the Optuna study persists between runs of the search
     paths.HPO_WORK_DIR,  # trial work folders, likewise
+    paths.DIAGNOSIS,  # pipeline/diagnose.py reads the train stage's models; no stage
     paths.STUDY_DIR,  # pipeline/study.py aggregates DVC experiments; no stage of one run
 }
 

@@ -1,0 +1,131 @@
+"""Why fine-tuning does or does not move a cloned policy: the diagnosis of issue 12, item 3.1.
+
+For a trained agent and the clone it started from (``models/agent.zip``, ``models/clone.zip``),
+:func:`diagnose` flies the validation tiles (their dihedral variants when ``train.val_augment``,
+test spawn, validation seeds) and reports, per policy:
+
+- ``argmax`` and ``sampled``: the mean validation metrics flown with the most likely action and
+  with actions sampled from the policy (what PPO's rollouts see). A sampled return far below the
+  argmax return means on-policy samples explore a worse policy than the one that is kept.
+- ``entropy``: the mean entropy of the action distribution per drone and decision, in nats, on
+  the states the argmax flight visits (``ln 3 ≈ 1.099`` is uniform over the three actions).
+
+and ``kl_clone_to_agent``: the mean ``KL(clone ‖ agent)`` per drone and decision on the states the
+agent visits (nats; 0 when fine-tuning left the policy where it started), with the share of
+decisions where the two argmax actions differ. The critic's explained variance over PPO is in
+the train stage's MLflow run (SB3's ``train/explained_variance``, one point per update).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch as th
+from numpy.typing import NDArray
+
+from floodrl.config import Params
+from floodrl.experiment.rollout import LoadedAgent
+from floodrl.experiment.validation import validate
+from floodrl.tile import Tile
+
+# The metrics of a validation row kept in the diagnosis.
+KEPT = ("discovery", "coverage", "episode_return", "crash_rate", "shield_rate")
+
+
+class _Probe:
+    """A controller that flies ``pilot`` and records, at every decision, the entropy of its
+    action distribution and, with a ``reference``, ``KL(reference ‖ pilot)`` and whether the two
+    argmax actions differ (per drone)."""
+
+    def __init__(self, pilot: LoadedAgent, reference: LoadedAgent | None = None) -> None:
+        self.pilot = pilot
+        self.reference = reference
+        self.entropy: list[NDArray[np.float64]] = []
+        self.kl: list[NDArray[np.float64]] = []
+        self.differ: list[NDArray[np.bool_]] = []
+
+    def _categoricals(self, agent: LoadedAgent, observation: dict[str, NDArray[Any]]
+                      ) -> list[th.distributions.Categorical]:
+        obs, _ = agent.policy.obs_to_tensor(observation)
+        dist = agent.policy.get_distribution(obs)
+        # SB3's MultiCategoricalDistribution: one Categorical per drone.
+        return list(dist.distribution)  # type: ignore[attr-defined]
+
+    def predict(self, observation: dict[str, NDArray[Any]], state: Any = None,
+                episode_start: NDArray[np.bool_] | None = None,
+                deterministic: bool = True) -> tuple[NDArray[Any], Any]:
+        """``pilot``'s actions ``(B, N)``; the statistics of this batch are recorded."""
+        with th.no_grad():
+            own = self._categoricals(self.pilot, observation)
+            self.entropy.append(th.stack([c.entropy() for c in own], 1).double().numpy())
+            if self.reference is not None:
+                ref = self._categoricals(self.reference, observation)
+                self.kl.append(th.stack([th.distributions.kl_divergence(r, c)
+                                         for r, c in zip(ref, own, strict=True)], 1)
+                               .double().numpy())
+                self.differ.append(th.stack([r.probs.argmax(-1) != c.probs.argmax(-1)
+                                             for r, c in zip(ref, own, strict=True)], 1)
+                                   .numpy())
+        return self.pilot.predict(observation, state, episode_start, deterministic)
+
+
+def _mean(chunks: Sequence[NDArray[Any]]) -> float:
+    return float(np.concatenate([c.ravel() for c in chunks]).mean()) if chunks else math.nan
+
+
+def _kept(row: dict[str, float]) -> dict[str, float]:
+    return {k: round(float(row[k]), 4) for k in KEPT if k in row}
+
+
+def policy_diagnosis(agent: LoadedAgent, val_tiles: Sequence[Tile], params: Params,
+                     n_seeds: int) -> dict[str, Any]:
+    """``argmax`` and ``sampled`` validation metrics and the mean ``entropy`` (nats per drone
+    and decision) of one policy on ``val_tiles`` (``n_seeds`` episodes per tile each)."""
+    probe = _Probe(agent)
+    argmax = validate(probe, val_tiles, params, n_seeds)
+    th.manual_seed(0)  # the sampled flights are reproducible
+    sampled = validate(_Sampled(agent), val_tiles, params, n_seeds)
+    return {"argmax": _kept(argmax), "sampled": _kept(sampled),
+            "entropy": round(_mean(probe.entropy), 4)}
+
+
+class _Sampled:
+    """``agent`` flown with sampled actions (``validate`` asks for argmax ones)."""
+
+    def __init__(self, agent: LoadedAgent) -> None:
+        self.agent = agent
+
+    def predict(self, observation: dict[str, NDArray[Any]], state: Any = None,
+                episode_start: NDArray[np.bool_] | None = None,
+                deterministic: bool = True) -> tuple[NDArray[Any], Any]:
+        """Sampled actions ``(B, N)``."""
+        return self.agent.predict(observation, state, episode_start, deterministic=False)
+
+
+def diagnose(agent: LoadedAgent, clone: LoadedAgent | None, val_tiles: Sequence[Tile],
+             params: Params, n_seeds: int) -> dict[str, Any]:
+    """The diagnosis of the module docstring.
+
+    Args:
+        agent: The kept agent.
+        clone: Its start (the behaviour clone), or None where training started from scratch.
+        val_tiles: The tiles flown (the validation tiles, variants included).
+        params: All parameters (environment sections, spawn).
+        n_seeds: Episodes per tile for each flight (validation seeds ``0 … n−1``).
+
+    Returns:
+        ``{"agent": {...}, "clone": {...}, "kl_clone_to_agent": float, "argmax_differs":
+        float, "n_episodes": int}`` (``clone`` and the KL keys only with a clone).
+    """
+    out: dict[str, Any] = {"n_episodes": len(val_tiles) * n_seeds,
+                           "agent": policy_diagnosis(agent, val_tiles, params, n_seeds)}
+    if clone is not None:
+        out["clone"] = policy_diagnosis(clone, val_tiles, params, n_seeds)
+        probe = _Probe(agent, reference=clone)
+        validate(probe, val_tiles, params, n_seeds)
+        out["kl_clone_to_agent"] = round(_mean(probe.kl), 5)
+        out["argmax_differs"] = round(_mean(probe.differ), 4)
+    return out

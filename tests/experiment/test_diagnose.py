@@ -1,0 +1,64 @@
+"""The diagnosis of a fine-tuned policy against its start: entropy, sampled flights, KL drift."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import pytest
+import torch as th
+
+from floodrl.config import Params
+from floodrl.experiment.diagnose import diagnose
+from floodrl.experiment.rollout import LoadedAgent
+from floodrl.policy import FleetPolicy, policy_kwargs
+from floodrl.sim.env import FleetCoverageEnv
+from floodrl.sim.fixtures import make_tile
+from floodrl.tile import Tile
+
+TILE_PX = 300
+
+
+def _params() -> Params:
+    params = Params()
+    return dataclasses.replace(params, fleet=dataclasses.replace(params.fleet, horizon_s=8.0))
+
+
+@pytest.fixture(scope="module")
+def tiles() -> list[Tile]:
+    return [make_tile("village", TILE_PX, 5)]
+
+
+def _agent(tiles: list[Tile], seed: int, scale: float = 1.0) -> LoadedAgent:
+    params = _params()
+    env = FleetCoverageEnv(tiles, fleet=params.fleet, sensor=params.sensor,
+                           observation=params.observation, reward=params.reward,
+                           spawn=params.spawn)
+    th.manual_seed(seed)
+    policy = FleetPolicy(env.observation_space, env.action_space, lambda _: 0.0,
+                         **policy_kwargs("fast"))
+    with th.no_grad():
+        policy.action_net.weight.mul_(scale)
+    policy.set_training_mode(False)
+    return LoadedAgent(policy)
+
+
+def test_a_policy_against_itself_has_no_drift(tiles: list[Tile]) -> None:
+    agent = _agent(tiles, 0)
+    report = diagnose(agent, agent, tiles, _params(), n_seeds=2)
+    assert report["kl_clone_to_agent"] == pytest.approx(0.0, abs=1e-9)
+    assert report["argmax_differs"] == 0.0
+    assert report["agent"] == report["clone"]
+    assert report["n_episodes"] == 2
+    for flight in ("argmax", "sampled"):
+        assert 0.0 <= report["agent"][flight]["coverage"] <= 1.0
+    assert 0.0 < report["agent"]["entropy"] <= math.log(3) + 1e-6
+
+
+def test_drift_and_entropy_follow_the_weights(tiles: list[Tile]) -> None:
+    clone = _agent(tiles, 0)
+    other = _agent(tiles, 1, scale=50.0)  # other weights, sharpened logits
+    report = diagnose(other, clone, tiles, _params(), n_seeds=1)
+    assert report["kl_clone_to_agent"] > 0.0
+    assert report["agent"]["entropy"] < report["clone"]["entropy"]
+    assert "clone" not in diagnose(other, None, tiles, _params(), n_seeds=1)
