@@ -52,7 +52,7 @@ class _Probe:
         obs, _ = agent.policy.obs_to_tensor(observation)
         dist = agent.policy.get_distribution(obs)
         # SB3's MultiCategoricalDistribution: one Categorical per drone.
-        return list(dist.distribution)  # type: ignore[attr-defined]
+        return list(dist.distribution)  # type: ignore[attr-defined, arg-type]
 
     def predict(self, observation: dict[str, NDArray[Any]], state: Any = None,
                 episode_start: NDArray[np.bool_] | None = None,
