@@ -302,6 +302,8 @@ stages:
       - floodrl/experiment/decomposition.py
       - floodrl/experiment/evaluate.py
       - floodrl/experiment/figures.py
+      - floodrl/experiment/figures_episode.py
+      - floodrl/experiment/figures_style.py
       - floodrl/experiment/headline.py
       - floodrl/experiment/methods.py
       - floodrl/experiment/prior_channels.py

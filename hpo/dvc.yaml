@@ -16,12 +16,8 @@ stages:
       - floodrl/config.py
       - floodrl/experiment/__init__.py
       - floodrl/experiment/augment.py
-      - floodrl/experiment/baselines.py
       - floodrl/experiment/callbacks.py
-      - floodrl/experiment/decomposition.py
-      - floodrl/experiment/evaluate.py
-      - floodrl/experiment/figures.py
-      - floodrl/experiment/headline.py
+      - floodrl/experiment/figures_style.py
       - floodrl/experiment/hpo.py
       - floodrl/experiment/hpo_figure.py
       - floodrl/experiment/hpo_objective.py
@@ -34,7 +30,6 @@ stages:
       - floodrl/experiment/methods.py
       - floodrl/experiment/prior_channels.py
       - floodrl/experiment/prior_model.py
-      - floodrl/experiment/replay.py
       - floodrl/experiment/resume.py
       - floodrl/experiment/rollout.py
       - floodrl/experiment/served_agent.py

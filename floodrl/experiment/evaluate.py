@@ -16,6 +16,7 @@ which MLflow's compare view lays side by side.
 from __future__ import annotations
 
 import dataclasses
+import sys
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -23,6 +24,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+from tqdm import tqdm
 
 from floodrl import paths
 from floodrl.config import Params
@@ -69,7 +71,8 @@ def evaluate_methods(params: Params, root: Path, tiles: Sequence[Tile],
                      keep_trajectories: Sequence[tuple[str, int]] = (),
                      seeds: Sequence[int] | None = None,
                      fit_baselines_now: bool = True,
-                     baselines_dir: Path | None = None) -> EpisodeTable:
+                     baselines_dir: Path | None = None,
+                     progress: bool = False) -> EpisodeTable:
     """The agent (``models/agent.zip``), its cloned start (``models/clone.zip``, when
     ``train.imitation`` clones a planner), the Lawnmower and the ``baselines.methods`` on
     ``tiles``, all in the same env instances.
@@ -86,6 +89,7 @@ def evaluate_methods(params: Params, root: Path, tiles: Sequence[Tile],
             fitted baselines from there if present and skip the adaptation metric.
         baselines_dir: Where fitted baselines are saved (default ``models/baselines``; the
             evaluate stage passes its staged path, :class:`floodrl.io.OutputSet`).
+        progress: Show a progress bar over the episodes (methods × tiles × seeds, stderr).
 
     Raises:
         ModelFileError: If the model is missing, corrupt or made for another environment.
@@ -115,19 +119,20 @@ def evaluate_methods(params: Params, root: Path, tiles: Sequence[Tile],
         elif (root / paths.BASELINES_DIR).exists():
             methods.update(baseline_methods(BaselineArtifacts.load(root / paths.BASELINES_DIR),
                                             params))
+    # Every trajectory is kept for the evaluate stage: the cross-tile replay (adaptation
+    # metric) needs them all.
+    kept = (sorted(set(keep_trajectories) | set(all_pairs(tiles, seeds))) if fit_baselines_now
+            else keep_trajectories)
+    with tqdm(total=len(methods) * len(tiles) * len(seeds), desc="evaluate", unit="episode",
+              file=sys.stderr, dynamic_ncols=True, mininterval=1.0,
+              disable=not progress) as bar:
+        table = run_episodes(tiles, methods, seeds, fleet=params.fleet, sensor=params.sensor,
+                             observation=params.observation, reward=params.reward,
+                             spawn=params.spawn, spawn_mode=params.spawn.test,
+                             tile_classes=classes, deterministic=params.evaluate.deterministic,
+                             keep_trajectories=kept, progress=bar.update)
     if not fit_baselines_now:
-        return run_episodes(tiles, methods, seeds, fleet=params.fleet, sensor=params.sensor,
-                            observation=params.observation, reward=params.reward,
-                            spawn=params.spawn, spawn_mode=params.spawn.test,
-                            tile_classes=classes, deterministic=params.evaluate.deterministic,
-                            keep_trajectories=keep_trajectories)
-    # Every trajectory is kept: the cross-tile replay (adaptation metric) needs them all.
-    kept = sorted(set(keep_trajectories) | set(all_pairs(tiles, seeds)))
-    table = run_episodes(tiles, methods, seeds, fleet=params.fleet, sensor=params.sensor,
-                         observation=params.observation, reward=params.reward,
-                         spawn=params.spawn, spawn_mode=params.spawn.test, tile_classes=classes,
-                         deterministic=params.evaluate.deterministic,
-                         keep_trajectories=kept)
+        return table
     rows = add_adaptation(table.rows, table.trajectories, tiles, params.sensor.footprint_m,
                           params.reward.target_min_grade)
     return dataclasses.replace(table, rows=rows)
@@ -216,7 +221,7 @@ def _log_methods(per_method: Mapping[str, Mapping[str, float]], episodes: pd.Dat
     log_text(_methods_csv(per_method), "eval/methods.csv")
 
 
-def run_evaluate(params: Params, root: Path) -> dict[str, Any]:
+def run_evaluate(params: Params, root: Path, progress: bool = True) -> dict[str, Any]:
     """Stage ``evaluate``: every test tile × ``evaluate.n_seeds`` seeds, agent and Lawnmower.
 
     Writes ``reports/eval/episodes.csv`` (one row per episode), ``reports/eval/curves.npz``,
@@ -226,6 +231,11 @@ def run_evaluate(params: Params, root: Path) -> dict[str, Any]:
     ``reports/eval/paired.json`` (every method minus the Lawnmower on the same episodes),
     ``reports/eval/decomposition.json`` and ``.md`` (the agent's gain split into path fit and
     adaptation, :mod:`floodrl.experiment.decomposition`) and ``reports/mlflow/evaluate.json``.
+
+    Args:
+        params: All parameters.
+        root: Repository root.
+        progress: Show a progress bar over the episodes (stderr).
     """
     tiles = load_split(params, root, "test")
     if not tiles:
@@ -238,7 +248,8 @@ def run_evaluate(params: Params, root: Path) -> dict[str, Any]:
         with stage_run("evaluate", logged, root, params.data.scenario,
                        record=out[paths.run_record("evaluate")]):
             started = time.perf_counter()
-            table = evaluate_methods(params, root, tiles, baselines_dir=out[paths.BASELINES_DIR])
+            table = evaluate_methods(params, root, tiles, baselines_dir=out[paths.BASELINES_DIR],
+                                     progress=progress)
             wall = time.perf_counter() - started
             write_csv_atomic(table.rows, out[paths.EPISODES], float_format=CSV_FLOAT_FORMAT)
             table.save_curves(out[paths.CURVES])

@@ -16,7 +16,7 @@ import pandas as pd
 from matplotlib import colormaps
 from matplotlib.figure import Figure
 
-from floodrl.experiment.figures import save_figure
+from floodrl.experiment.figures_style import save_figure
 from floodrl.experiment.stats import summarize
 
 LAWNMOWER = "lawnmower"

@@ -41,7 +41,9 @@ def fit_prior(params: Params, train_tiles: Sequence[Tile], val_tiles: Sequence[T
     model = fit_prior_model(train_tiles, params.baselines.prior, params.reward.target_min_grade,
                             params.baselines.seed, val_tiles)
     model.report["fit_s"] = round(time.perf_counter() - started, 2)
-    log.info("prior model: validation ROC-AUC %s", model.report.get("val", {}).get("roc_auc"))
+    auc = model.report.get("val", {}).get("roc_auc")
+    log.info("prior model: validation ROC-AUC %s",
+             "n/a" if auc is None else f"{float(auc):.3f}")
     return model
 
 
