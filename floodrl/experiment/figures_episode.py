@@ -281,27 +281,37 @@ def annotate_frame(frame: NDArray[np.uint8], title: str, caption: str) -> NDArra
     return np.asarray(canvas)
 
 
-def episode_gif(tile: Tile, agent: Any, params: Params, seed: int, path: Path, fps: int = 12,
-                every: int = 1, label: str = METHOD_LABELS["agent"]) -> Path:
-    """An animated GIF of the agent's episode on ``tile`` (``env.render()`` frames), each under
-    a header with the method, the tile and the frame's clock and running discovery
-    (:func:`frame_caption`).
+def episode_frames(tile: Tile, agent: Any, params: Params, seed: int, every: int = 1,
+                   label: str = METHOD_LABELS["agent"]
+                   ) -> tuple[list[NDArray[np.uint8]], list[str]]:
+    """Fly the agent's episode on ``tile`` and picture it (``env.render()``), each frame under a
+    header with the method, the tile and the frame's clock and running discovery.
 
     Args:
-        every: Keep every this many decisions as a frame.
+        tile: The tile flown (test spawn, seed ``seed``).
+        agent: A controller with SB3's batched ``predict``.
+        params: All parameters.
+        seed: Episode seed.
+        every: Keep every this many decisions as a frame (and the last).
         label: The method's display name, in the title.
+
+    Returns:
+        ``(frames, captions)``: ``(H + header, W, 3)`` uint8 RGB frames (the start, then every
+        ``every`` decisions) and each one's :func:`frame_caption`.
     """
     env = fleet_env([tile], params, params.spawn.test, render_mode="rgb_array")
     obs, _ = env.reset(seed=seed, options={"tile_index": 0})
     title = f"{label} · tile {tile.tile_id} · seed {seed}"
-    horizon = params.fleet.horizon_s
+    frames: list[NDArray[np.uint8]] = []
+    captions: list[str] = []
 
-    def frame() -> NDArray[np.uint8]:
+    def picture() -> None:
         metrics = env.sim.metrics(0)
-        return annotate_frame(np.asarray(env.render()), title, frame_caption(
-            float(metrics["survival_s"]), horizon, float(metrics["discovery"])))
+        captions.append(frame_caption(float(metrics["survival_s"]), params.fleet.horizon_s,
+                                      float(metrics["discovery"])))
+        frames.append(annotate_frame(np.asarray(env.render()), title, captions[-1]))
 
-    frames = [frame()]
+    picture()
     done, k = False, 0
     while not done:
         batch = {key: value[None] for key, value in obs.items()}
@@ -310,7 +320,14 @@ def episode_gif(tile: Tile, agent: Any, params: Params, seed: int, path: Path, f
         done = bool(terminated or truncated)
         k += 1
         if k % every == 0 or done:
-            frames.append(frame())
+            picture()
+    return frames, captions
+
+
+def episode_gif(tile: Tile, agent: Any, params: Params, seed: int, path: Path, fps: int = 12,
+                every: int = 1, label: str = METHOD_LABELS["agent"]) -> Path:
+    """An animated GIF of the agent's episode on ``tile`` (:func:`episode_frames`)."""
+    frames, _ = episode_frames(tile, agent, params, seed, every, label)
     with atomic_path(path) as tmp:
         iio.imwrite(tmp, np.stack(frames), extension=".gif", duration=int(1000 / fps), loop=0)
     return path

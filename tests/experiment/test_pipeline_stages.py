@@ -86,7 +86,8 @@ def repo(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.mark.slow
-def test_stages_end_to_end(repo: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_stages_end_to_end(repo: Path, monkeypatch: pytest.MonkeyPatch,
+                            capsys: pytest.CaptureFixture[str]) -> None:
     uri = f"sqlite:///{repo / 'mlflow.db'}"
     monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
     monkeypatch.setenv(PIPELINE_RUN_ENV, "end-to-end")
@@ -97,6 +98,8 @@ def test_stages_end_to_end(repo: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     assert train["steps"] == 128 and (repo / "models" / "agent.zip").is_file()
     assert (repo / "reports" / "train" / "history.csv").is_file()
     summary = run_evaluate(params, repo)
+    # A bar over the episodes: (agent, lawnmower, 2 baselines) × 2 tiles × 2 seeds.
+    assert "evaluate: 100%" in (err := capsys.readouterr().err) and "16/16" in err
     saved = json.loads((repo / paths.METRICS).read_text())
     assert set(saved) == set(GROUPS)
     for method in ("agent", "lawnmower"):
@@ -117,6 +120,7 @@ def test_stages_end_to_end(repo: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     curve = pd.read_csv(repo / "reports" / "eval" / "discovery_curve.csv")
     assert {"t_s", "agent", "agent_lo", "agent_hi", "lawnmower"} <= set(curve.columns)
     figures = run_figures(params, repo)
+    assert "figures: 100%" in (err := capsys.readouterr().err) and "8/8" in err
     for name in paths.FIGURE_FILES.values():
         path = repo / "reports" / "figures" / name
         assert path.is_file() and path.stat().st_size > 1000, name
