@@ -18,6 +18,7 @@ from matplotlib import colormaps, font_manager
 from matplotlib import patheffects as pe
 from matplotlib.colors import to_rgba
 from matplotlib.figure import Figure
+from matplotlib.layout_engine import ConstrainedLayoutEngine
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch, PathPatch, Rectangle
 from matplotlib.path import Path as MplPath
@@ -116,7 +117,8 @@ def fig2_figure(tile: Tile, params: Params, seed: int, decisions: int = 12) -> F
         titles += ["Damage prior", f"Damage prior ({context_m:g} m)",
                    f"Coverage ({context_m:g} m)"]
         windows += [layers_m, context_m, context_m]
-    fig = Figure(figsize=(3.75 * len(titles), 4.6), layout="constrained")
+    # A little more room than the default between the panels' titles and the suptitle.
+    fig = Figure(figsize=(3.75 * len(titles), 4.6), layout=ConstrainedLayoutEngine(h_pad=0.08))
     axes = fig.subplots(1, len(titles))
     for c, (ax, title, window) in enumerate(zip(axes, titles, windows, strict=True)):
         off = off_map_mask(pose, window, crop, map_w, map_h)
