@@ -6,6 +6,7 @@ them to a root (``root / paths.METRICS``) and never spells a literal of its own.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 SPLITS = ("train", "val", "test")
@@ -77,3 +78,45 @@ def tile_store(split: str) -> Path:
 def run_record(stage: str) -> Path:
     """The file holding a stage's MLflow run id (``reports/mlflow/<stage>.json``)."""
     return RUNS_DIR / f"{stage}.json"
+
+
+# Where DVC copies the workspace for ``dvc exp run --temp`` and queued experiments
+# (``<repo>/.dvc/tmp/exps/tmpXXXXXXXX``); DVC sets ``$DVC_ROOT`` to the original repository.
+EXPERIMENT_TMP = (".dvc", "tmp", "exps")
+DVC_ROOT_ENV = "DVC_ROOT"
+
+
+def workspace_root(root: Path) -> Path | None:
+    """The workspace a DVC temporary experiment folder ``root`` was copied from, or None.
+
+    ``dvc exp run --temp`` and ``dvc queue start`` run the pipeline in a copy of the repository
+    under ``<workspace>/.dvc/tmp/exps/``, where a relative path that leaves the repository
+    (``../shared/data/…``) points elsewhere. The workspace is ``$DVC_ROOT`` (which DVC sets to
+    the original repository for such runs) when ``root`` lies in its experiments folder, else
+    the folder above ``.dvc/tmp/exps`` when ``root`` is inside one.
+    """
+    here = Path(root).resolve()
+    env = os.environ.get(DVC_ROOT_ENV)
+    if env:
+        original = Path(env).resolve()
+        if here != original and here.is_relative_to(original.joinpath(*EXPERIMENT_TMP)):
+            return original
+    parts = here.parts
+    for i in range(len(parts) - len(EXPERIMENT_TMP), 0, -1):
+        if parts[i:i + len(EXPERIMENT_TMP)] == EXPERIMENT_TMP and len(parts) > i + 3:
+            return Path(*parts[:i])
+    return None
+
+
+def given_path_candidates(value: str | Path, root: Path) -> list[Path]:
+    """Where a path given in ``params.yaml`` may lie, in the order to try.
+
+    An absolute path is itself; a relative one is taken against ``root``, then, inside a DVC
+    temporary experiment (:func:`workspace_root`), against the workspace it was copied from.
+    """
+    path = Path(value)
+    if path.is_absolute():
+        return [path]
+    original = workspace_root(root)
+    tried = [Path(root) / path]
+    return tried if original is None else [*tried, original / path]

@@ -71,7 +71,7 @@ def build_tiles(root: Path, params: Params, ems: Path, osm: Path | None,
     """The tiles (by id, every split) and the fusion + tiles metrics of one build."""
     root.mkdir(parents=True, exist_ok=True)
     SourceManifest("local", [str(ems)], str(osm) if osm else None,
-                   [str(dem)] if dem else []).write(root / paths.MANIFEST)
+                   [str(dem)] if dem else []).write(root / paths.MANIFEST, root)
     fusion = run_vectors(params, root)
     metrics = run_tiles(params, root, progress=False)
     tiles = {t.tile_id: t for s in paths.SPLITS for t in read_tiles(root / paths.tile_store(s))}

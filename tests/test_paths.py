@@ -107,3 +107,26 @@ def test_every_stage_depends_on_the_params_stamp() -> None:
     for name, stage in spec["stages"].items():
         if name != "params":
             assert paths.PARAMS_OK.as_posix() in _entries(stage["deps"]), name
+
+
+def test_relative_given_paths_resolve_in_dvc_temp_experiments(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Inside ``.dvc/tmp/exps/<tmp>`` a relative path is tried against the root, then against
+    the workspace DVC copied (``$DVC_ROOT``, or the folder above ``.dvc/tmp/exps``)."""
+    workspace = tmp_path / "repo"
+    temp = workspace / ".dvc" / "tmp" / "exps" / "tmpab12cd34"
+    temp.mkdir(parents=True)
+    given = "../shared/data/ems"
+    monkeypatch.delenv(paths.DVC_ROOT_ENV, raising=False)
+    assert paths.workspace_root(workspace) is None
+    assert paths.given_path_candidates(given, workspace) == [workspace / given]
+    assert paths.workspace_root(temp) == workspace.resolve()
+    assert paths.given_path_candidates(given, temp) == [temp / given,
+                                                        workspace.resolve() / given]
+    # $DVC_ROOT names the original repository (DVC sets it for --temp and queued runs).
+    monkeypatch.setenv(paths.DVC_ROOT_ENV, str(workspace))
+    assert paths.workspace_root(temp) == workspace.resolve()
+    # A stage run in the workspace itself: DVC_ROOT is the root, nothing else to try.
+    assert paths.workspace_root(workspace) is None
+    # An absolute path is itself.
+    assert paths.given_path_candidates(tmp_path / "x", temp) == [tmp_path / "x"]

@@ -59,7 +59,7 @@ def run_fetch(params: Params, root: Path, progress: bool = True) -> SourceManife
             prepare_scenario(params.data, staged, root / paths.CACHE_DIR, root, progress),
             staged, raw_dir,
         )
-        manifest.write(staged / paths.MANIFEST.relative_to(paths.RAW_DIR))
+        manifest.write(staged / paths.MANIFEST.relative_to(paths.RAW_DIR), root)
     return manifest
 
 
@@ -70,7 +70,7 @@ def _check_outside(files: dict[str, Any], key: str, root: Path, folder: Path) ->
         for value in (given if isinstance(given, list) else [given]):
             if value is None:
                 continue
-            path = Path(value) if Path(value).is_absolute() else root / value
+            path = paths.given_path_candidates(value, root)[0]
             if path.resolve().is_relative_to(folder.resolve()):
                 raise SourceError(f"{value}: file given as {key}.{name} lies inside {folder}, "
                                   "which the fetch stage replaces; move it elsewhere")
@@ -96,7 +96,7 @@ def run_vectors(params: Params, root: Path) -> dict[str, Any]:
     ``data/interim/vectors.gpkg`` and ``reports/fusion_metrics.json`` are written as one set.
     """
     started = time.perf_counter()
-    manifest = SourceManifest.read(root / paths.MANIFEST)
+    manifest = SourceManifest.read(root / paths.MANIFEST, root)
     # The set is made (its folders checked writable) before the sources are read and fused.
     with staged_outputs(root, VECTORS_OUTPUTS) as out:
         sources = load_sources(
@@ -116,7 +116,7 @@ def run_vectors(params: Params, root: Path) -> dict[str, Any]:
 def run_tiles(params: Params, root: Path, progress: bool = True) -> dict[str, Any]:
     """Stage ``tiles``: rasterise the AOI, cut and split tiles, write Zarr stores, index, Fig. 1."""
     started = time.perf_counter()
-    manifest = SourceManifest.read(root / paths.MANIFEST)
+    manifest = SourceManifest.read(root / paths.MANIFEST, root)
     vectors = read_vectors(root / paths.VECTORS)
     kept, table, metrics = build_tileset(
         vectors, [Path(p) for p in manifest.dem], params.grid, params.tiles, progress=progress

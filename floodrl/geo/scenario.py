@@ -4,16 +4,20 @@
 * ``ahr2021`` — downloaded (cached, resumable, checksummed) into ``cache_dir``.
 * ``local`` — the user's own files, referenced where they lie.
 
-Each returns a :class:`SourceManifest`, the small JSON file the later stages read.
+Each returns a :class:`SourceManifest`, the small JSON file the later stages read. Its paths are
+stored relative to the repository root where they lie inside it (a copied or moved clone reads
+its own files) and resolved against the root on reading (:meth:`SourceManifest.read`).
 """
 
 from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from floodrl import paths
 from floodrl.config import Data
 from floodrl.geo.ahr2021 import fetch_ahr2021
 from floodrl.geo.sources import SourceError
@@ -39,29 +43,57 @@ class SourceManifest:
     osm: str | None = None
     dem: list[str] = field(default_factory=list)
 
-    def write(self, path: Path) -> Path:
-        """Write as JSON (temporary file, then rename)."""
-        return write_json_atomic(path, asdict(self), nan_as_null=False)
+    def write(self, path: Path, root: Path) -> Path:
+        """Write as JSON (temporary file, then rename), paths under ``root`` relative to it."""
+        return write_json_atomic(path, asdict(self._mapped(lambda p: _relative(p, root))),
+                                 nan_as_null=False)
 
     @classmethod
-    def read(cls, path: Path) -> SourceManifest:
-        """Read a manifest written by :meth:`write`."""
+    def read(cls, path: Path, root: Path) -> SourceManifest:
+        """Read a manifest written by :meth:`write`; relative paths are resolved against
+        ``root`` (the repository root)."""
         if not path.exists():
             raise SourceError(f"{path}: source manifest not found (run `dvc repro fetch`)")
         try:
             raw = json.loads(path.read_text())
-            return cls(**raw)
+            manifest = cls(**raw)
         except (json.JSONDecodeError, TypeError) as error:
             raise SourceError(f"{path}: not a source manifest: {error}") from None
+        return manifest._mapped(lambda p: str(p if Path(p).is_absolute() else Path(root) / p))
+
+    def _mapped(self, change: Callable[[str], str]) -> SourceManifest:
+        """This manifest with ``change`` applied to every path."""
+        return SourceManifest(self.scenario, [change(p) for p in self.ems],
+                              change(self.osm) if self.osm else None,
+                              [change(p) for p in self.dem])
 
 
-def _local_path(value: str | None, key: str, root: Path) -> str | None:
+def _relative(value: str, root: Path) -> str:
+    """``value`` as a POSIX path relative to ``root`` when it lies inside it, else unchanged."""
+    path = Path(value)
+    base = Path(root).resolve()
+    absolute = (path if path.is_absolute() else base / path).resolve()
+    return absolute.relative_to(base).as_posix() if absolute.is_relative_to(base) else value
+
+
+def local_path(value: str | None, key: str, root: Path) -> str | None:
+    """The file a ``data.local.*`` value names, or None when unset.
+
+    A relative value is taken against ``root``, then, inside a DVC temporary experiment
+    (``dvc exp run --temp``, ``dvc queue start``), against the workspace it was copied from
+    (:func:`floodrl.paths.given_path_candidates`), so ``../shared/data/…`` works in both.
+
+    Raises:
+        SourceError: Naming ``key`` and every path tried, if none exists.
+    """
     if value is None:
         return None
-    path = (root / value) if not Path(value).is_absolute() else Path(value)
-    if not path.exists():
-        raise SourceError(f"{value}: file given as {key} not found")
-    return str(path)
+    tried = paths.given_path_candidates(value, root)
+    found = next((p for p in tried if p.exists()), None)
+    if found is None:
+        raise SourceError(f"{value}: file given as {key} not found (tried "
+                          + " and ".join(str(p) for p in tried) + ")")
+    return str(found)
 
 
 def prepare_scenario(
@@ -80,8 +112,9 @@ def prepare_scenario(
         SourceError: On a missing local file; download errors propagate as DownloadError.
     """
     if data.scenario == "synthetic":
-        paths = write_synthetic_scenario(raw_dir / "synthetic", data.synthetic, data.seed)
-        return SourceManifest("synthetic", [str(paths.ems_dir)], str(paths.osm), [str(paths.dem)])
+        written = write_synthetic_scenario(raw_dir / "synthetic", data.synthetic, data.seed)
+        return SourceManifest("synthetic", [str(written.ems_dir)], str(written.osm),
+                              [str(written.dem)])
     if data.scenario == "ahr2021":
         fetched = fetch_ahr2021(data.ahr2021, cache_dir / "ahr2021", progress=progress)
         return SourceManifest(
@@ -93,9 +126,9 @@ def prepare_scenario(
     if data.scenario == "local":
         if not data.local.ems:
             raise SourceError("data.local.ems: required when data.scenario=local")
-        ems = [str(_local_path(item, "data.local.ems", root)) for item in data.local.ems]
-        osm = _local_path(data.local.osm, "data.local.osm", root)
-        dem = _local_path(data.local.dem, "data.local.dem", root)
+        ems = [str(local_path(item, "data.local.ems", root)) for item in data.local.ems]
+        osm = local_path(data.local.osm, "data.local.osm", root)
+        dem = local_path(data.local.dem, "data.local.dem", root)
         if osm is None:
             logger.warning(
                 "data.local.osm not set: no buildings in the infra layer, roads/water from "

@@ -358,7 +358,7 @@ def scenario_stats(root: Path, crs: str) -> dict[str, Any]:
         SourceError: If a stage's output is missing.
         TileSetError: If a tile store or the index is missing.
     """
-    manifest = SourceManifest.read(root / paths.MANIFEST)
+    manifest = SourceManifest.read(root / paths.MANIFEST, root)
     products = [read_ems_product(Path(p), crs) for p in manifest.ems]
     vectors = read_vectors(root / paths.VECTORS)
     points = gpd.GeoDataFrame(pd.concat([p.points for p in products], ignore_index=True),

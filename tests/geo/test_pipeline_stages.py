@@ -3,6 +3,7 @@
 import errno
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -205,6 +206,27 @@ def test_missing_local_file(tmp_path: Path) -> None:
         run_fetch(params, tmp_path, progress=False)
 
 
+def test_local_paths_resolve_against_the_workspace_of_a_dvc_temp_experiment(
+        tmp_path: Path, tiny_aoi: dict[str, Path], monkeypatch: pytest.MonkeyPatch) -> None:
+    """``../shared/…`` given in params.yaml, fetched inside ``.dvc/tmp/exps/<tmp>`` (where
+    ``dvc exp run --temp`` and queued experiments run): found beside the original workspace."""
+    workspace = tmp_path / "work" / "repo"
+    temp = workspace / ".dvc" / "tmp" / "exps" / "tmpab12cd34"
+    temp.mkdir(parents=True)
+    shared = tmp_path / "work" / "shared"
+    shared.mkdir()
+    shutil.copytree(tiny_aoi["ems"], shared / "ems")
+    monkeypatch.setenv("DVC_ROOT", str(workspace))
+    manifest = run_fetch(_params({"ems": "../shared/ems"}), temp, progress=False)
+    assert manifest.ems == [str(workspace.resolve() / "../shared/ems")]
+    # Neither exists: one line naming the parameter and both places tried.
+    with pytest.raises(SourceError) as missing:
+        run_fetch(_params({"ems": "../shared/nowhere"}), temp, progress=False)
+    assert str(missing.value) == (
+        f"../shared/nowhere: file given as data.local.ems not found (tried "
+        f"{temp / '../shared/nowhere'} and {workspace.resolve() / '../shared/nowhere'})")
+
+
 def test_cli_unknown_scenario_is_one_line(tmp_path: Path) -> None:
     raw = yaml.safe_load((REPO / "params.yaml").read_text())
     raw["data"]["scenario"] = "atlantis"
@@ -302,7 +324,7 @@ def _synthetic(seed: int) -> Any:
         "width_km": 3, "height_km": 2, "n_villages": 2, "n_farms": 6}}})
 
 
-def _half_written_manifest(manifest: SourceManifest, path: Path) -> Path:
+def _half_written_manifest(manifest: SourceManifest, path: Path, root: Path) -> Path:
     """A manifest writer that stops on a full disk halfway through the file."""
     path.write_text('{"scenario": ')
     raise OSError(errno.ENOSPC, "No space left on device", str(path))
@@ -316,7 +338,15 @@ def test_fetch_replaces_the_raw_folder_whole(tmp_path: Path, make_read_only: Any
     # Written aside, the manifest still names the files where they end up.
     synthetic = raw / "synthetic"
     assert [Path(manifest.ems[0]).parent, Path(manifest.dem[0]).parents[1]] == [synthetic] * 2
-    assert SourceManifest.read(root / paths.MANIFEST) == manifest
+    assert SourceManifest.read(root / paths.MANIFEST, root) == manifest
+    # Stored relative to the root, so a copied clone reads its own files.
+    stored = json.loads((root / paths.MANIFEST).read_text())
+    assert stored["ems"] == ["data/raw/current/synthetic/ems"], stored
+    assert not any(Path(p).is_absolute() for p in [*stored["ems"], *stored["dem"], stored["osm"]])
+    copy = tmp_path / "copy"
+    shutil.copytree(root, copy)
+    assert SourceManifest.read(copy / paths.MANIFEST, copy).ems == [
+        str(copy / paths.RAW_DIR / "synthetic" / "ems")]
     assert all(Path(p).exists() for p in [*manifest.ems, *manifest.dem, str(manifest.osm)])
     before = _snapshot(root, FETCH_OUTPUTS)
     assert len(before) > 5
