@@ -47,7 +47,14 @@ from optuna.trial import FrozenTrial, TrialState
 
 from floodrl import paths
 from floodrl.config import HPO_OBJECTIVES, Hpo, Params, as_dict
-from floodrl.experiment.tracking import RunRef, redact_uri, shared_run, tracking_uri
+from floodrl.experiment.tracking import (
+    RunRef,
+    record_uri,
+    redact_uri,
+    relative_sqlite_uri,
+    shared_run,
+    tracking_uri,
+)
 from floodrl.io import write_json_atomic
 
 OBJECTIVES = HPO_OBJECTIVES
@@ -512,6 +519,6 @@ def study_run(study: optuna.Study, params: Params, hpo: Hpo, root: Path, url: st
                      SETTLE_S)
     write_json_atomic(record or root / paths.HPO_RUN_RECORD, {
         "stage": "hpo", "run_id": run.run_id, "experiment_id": run.experiment_id,
-        "study": study.study_name, "storage": redact_uri(url),
-        "tracking_uri": redact_uri(tracking_uri(root))})
+        "study": study.study_name, "storage": relative_sqlite_uri(url, root),
+        "tracking_uri": record_uri(root)})
     return run

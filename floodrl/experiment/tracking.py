@@ -19,6 +19,14 @@ A run shared by several workers (the HPO study's, :func:`shared_run`) has runs n
 The tracking URI is ``$MLFLOW_TRACKING_URI`` when set (a team's ``mlflow server``), else
 ``sqlite:///<repo>/mlflow.db`` with artifacts under ``<repo>/mlruns``. Browse with
 ``mlflow ui --backend-store-uri sqlite:///mlflow.db``.
+
+The repository's store is relocatable. MLflow stores absolute artifact locations (experiments,
+runs, logged models, model versions), so a copied or moved clone would read and write the
+original folder's ``mlruns``; :func:`open_store` (run by every stage before it logs) rewrites
+them, in one transaction, from the root the database was written at (the experiment tag
+``floodrl.repo_root``, else the folder above ``mlruns`` in its artifact location) to the current
+root. The run records (``reports/mlflow/<stage>.json``) name the store relative to the root
+(``sqlite:///mlflow.db``); :func:`resolve_record_uri` reads them back.
 """
 
 from __future__ import annotations
@@ -28,16 +36,20 @@ import json
 import logging
 import math
 import os
+import re
+import sqlite3
 import subprocess
 import time
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple, Protocol
+from urllib.parse import unquote, urlparse
 
 import mlflow
 from mlflow.tracking import MlflowClient
 from stable_baselines3.common.logger import KVWriter
 
+from floodrl import paths
 from floodrl.io import write_json_atomic
 
 log = logging.getLogger(__name__)
@@ -63,12 +75,160 @@ ARTIFACT_DIR = "mlruns"
 _MAX_PARAM_CHARS = 6000
 
 
+def store_root(root: Path) -> Path:
+    """The folder of the repository's store (``mlflow.db``, ``mlruns``): ``root``, or inside a
+    DVC temporary experiment (``dvc exp run --temp``, queued runs, which DVC deletes after) the
+    workspace it was copied from (:func:`floodrl.paths.workspace_root`); resolved."""
+    return paths.workspace_root(root) or Path(root).resolve()
+
+
 def tracking_uri(root: Path) -> str:
-    """The tracking URI: ``$MLFLOW_TRACKING_URI`` or ``sqlite:///<root>/mlflow.db``."""
-    env = os.environ.get("MLFLOW_TRACKING_URI")
+    """The tracking URI: ``$MLFLOW_TRACKING_URI`` or ``sqlite:///<root>/mlflow.db``
+    (:func:`store_root`)."""
+    env = user_tracking_uri()
     if env:
         return env
-    return f"sqlite:///{(Path(root).resolve() / DB_NAME).as_posix()}"
+    return f"sqlite:///{(store_root(root) / DB_NAME).as_posix()}"
+
+
+# The URI :func:`open_store` last handed to ``mlflow.set_tracking_uri``, which exports it as
+# ``$MLFLOW_TRACKING_URI``: that value is floodrl's own choice, not the user's.
+_opened: list[str] = []
+
+
+def user_tracking_uri() -> str | None:
+    """``$MLFLOW_TRACKING_URI`` when the user set it (not when :func:`open_store` did), else
+    None."""
+    env = os.environ.get("MLFLOW_TRACKING_URI")
+    return env if env and env not in _opened[-1:] else None
+
+
+def record_uri(root: Path) -> str:
+    """The tracking URI as a run record stores it: relative to ``root`` for a SQLite database
+    inside it (``sqlite:///mlflow.db``), else the URI without its password."""
+    return relative_sqlite_uri(tracking_uri(root), store_root(root))
+
+
+def relative_sqlite_uri(uri: str, root: Path) -> str:
+    """``uri`` with the path of a SQLite database inside ``root`` made relative to it
+    (``sqlite:///hpo/optuna.db``); any other URI without its password (:func:`redact_uri`)."""
+    if uri.startswith("sqlite:////"):
+        path = Path(uri[len("sqlite:///"):]).resolve()
+        base = Path(root).resolve()
+        if path.is_relative_to(base):
+            return f"sqlite:///{path.relative_to(base).as_posix()}"
+    return redact_uri(uri)
+
+
+def resolve_record_uri(uri: str, root: Path) -> str:
+    """A URI from a run record with a relative SQLite path resolved against ``root``."""
+    if uri.startswith("sqlite:///") and not uri.startswith("sqlite:////"):
+        return f"sqlite:///{(Path(root).resolve() / uri[len('sqlite:///'):]).as_posix()}"
+    return uri
+
+
+# The experiment tag recording the repository root a store was written at (a file URI).
+ROOT_TAG = "floodrl.repo_root"
+# Where a SQLite store keeps absolute artifact paths: (table, column), or (table, column,
+# key column, key) for a tag table's value. Tables of other MLflow versions that are absent
+# are skipped.
+_LOCATION_COLUMNS: tuple[tuple[str, ...], ...] = (
+    ("experiments", "artifact_location"),
+    ("runs", "artifact_uri"),
+    ("logged_models", "artifact_location"),
+    ("model_versions", "source"),
+    ("model_versions", "storage_location"),
+    ("trace_tags", "value", "key", "mlflow.artifactLocation"),
+)
+# An artifact location floodrl pinned: ``[file://]<root>/mlruns[/<experiment id>]``.
+_PINNED = re.compile(rf"^(?:file://)?(/.*)/{ARTIFACT_DIR}(?:/\d+)?/?$")
+
+
+def open_store(root: Path) -> str:
+    """Point MLflow at the tracking store of ``root`` and return its URI.
+
+    The repository's own SQLite store (no ``$MLFLOW_TRACKING_URI``) is first relocated to
+    ``root`` when it was written in another folder (:func:`relocate_store`).
+    """
+    uri = tracking_uri(root)
+    if not user_tracking_uri():
+        relocate_store(root)
+        _opened[:] = [uri]
+    mlflow.set_tracking_uri(uri)
+    return uri
+
+
+def _old_roots(db: sqlite3.Connection) -> set[str]:
+    """The roots (absolute POSIX paths) the experiments of ``db`` were written at."""
+    roots: set[str] = set()
+    tagged = set()
+    for experiment_id, value in db.execute(
+            "SELECT experiment_id, value FROM experiment_tags WHERE key = ?", (ROOT_TAG,)):
+        tagged.add(experiment_id)
+        roots.add(unquote(urlparse(value).path) if value.startswith("file:") else value)
+    for experiment_id, location in db.execute(
+            "SELECT experiment_id, artifact_location FROM experiments"):
+        match = _PINNED.match(location or "")
+        if experiment_id not in tagged and match:
+            roots.add(match.group(1))
+    return roots
+
+
+def relocate_store(root: Path) -> list[str]:
+    """Rewrite the absolute artifact locations of ``<root>/mlflow.db`` written under another
+    root to the same places under ``root``, in one transaction; record ``root`` on every
+    experiment (tag :data:`ROOT_TAG`).
+
+    Args:
+        root: The repository root (the store lies in :func:`store_root`).
+
+    Returns:
+        The old roots rewritten (empty when the store is new, absent or already here).
+
+    Raises:
+        RuntimeError: Naming the database, if it cannot be read or written.
+    """
+    base = store_root(root)
+    path = base / DB_NAME
+    if not path.is_file() or path.stat().st_size == 0:
+        return []
+    new = base.as_posix()
+    try:
+        with contextlib.closing(sqlite3.connect(path, timeout=60)) as db:
+            tables = {row[0] for row in db.execute(
+                "SELECT name FROM sqlite_master WHERE type = 'table'")}
+            if not {"experiments", "experiment_tags"} <= tables:
+                return []  # not an MLflow store (yet)
+            db.execute("BEGIN IMMEDIATE")
+            old_roots = sorted(r for r in _old_roots(db) if r != new)
+            for old in old_roots:
+                for table, column, *key in _LOCATION_COLUMNS:
+                    if table not in tables:
+                        continue
+                    where = f" AND {key[0]} = ?" if key else ""
+                    for prefix in (old, f"file://{old}"):
+                        target = new if prefix == old else f"file://{new}"
+                        # Only whole path components: <old>/... or <old> itself.
+                        db.execute(
+                            f"UPDATE {table} SET {column} = ? || substr({column}, ?) "
+                            f"WHERE ({column} = ? OR substr({column}, 1, ?) = ?){where}",
+                            (target, len(prefix) + 1, prefix, len(prefix) + 1, prefix + "/",
+                             *key[1:]))
+            ids = [row[0] for row in db.execute(
+                "SELECT experiment_id FROM experiments WHERE experiment_id NOT IN (SELECT "
+                "experiment_id FROM experiment_tags WHERE key = ? AND value = ?)",
+                (ROOT_TAG, base.as_uri()))]
+            db.executemany(
+                "INSERT INTO experiment_tags (key, value, experiment_id) VALUES (?, ?, ?) "
+                "ON CONFLICT (key, experiment_id) DO UPDATE SET value = excluded.value",
+                [(ROOT_TAG, base.as_uri(), i) for i in ids])
+            db.commit()
+    except sqlite3.Error as error:
+        raise RuntimeError(f"{path}: cannot relocate the MLflow store to {base}: "
+                           f"{error}") from None
+    if old_roots:
+        log.info("MLflow store %s relocated from %s", path, ", ".join(old_roots))
+    return old_roots
 
 
 def flatten_params(values: Mapping[str, Any], prefix: str = "") -> dict[str, str]:
@@ -156,12 +316,14 @@ def _ensure_experiment(name: str, root: Path) -> str:
     experiment = client.get_experiment_by_name(name)
     if experiment is None:
         location = None
-        if not os.environ.get("MLFLOW_TRACKING_URI"):
+        if not user_tracking_uri():
             # Pin artifacts beside the database instead of the caller's working directory.
-            location = (Path(root).resolve() / ARTIFACT_DIR).as_uri()
+            location = (store_root(root) / ARTIFACT_DIR).as_uri()
         try:
-            return str(client.create_experiment(name, artifact_location=location,
-                                                tags=EXPERIMENT_TAGS))
+            tags = dict(EXPERIMENT_TAGS)
+            if location is not None:
+                tags[ROOT_TAG] = store_root(root).as_uri()
+            return str(client.create_experiment(name, artifact_location=location, tags=tags))
         except mlflow.exceptions.MlflowException:
             # Another stage created it between our lookup and create.
             experiment = client.get_experiment_by_name(name)
@@ -170,6 +332,10 @@ def _ensure_experiment(name: str, root: Path) -> str:
     for key, value in EXPERIMENT_TAGS.items():
         if key not in experiment.tags:
             client.set_experiment_tag(experiment.experiment_id, key, value)
+    if not user_tracking_uri():
+        here = store_root(root).as_uri()
+        if experiment.tags.get(ROOT_TAG) != here:
+            client.set_experiment_tag(experiment.experiment_id, ROOT_TAG, here)
     return str(experiment.experiment_id)
 
 
@@ -268,14 +434,15 @@ def stage_run(stage: str, params: Mapping[str, Any], root: Path, scenario: str,
         root: Repository root (where ``mlflow.db`` lives by default).
         scenario: ``data.scenario``, logged as a tag.
         record: Where to write ``{"stage", "run_id", "parent_run_id", "experiment_id",
-            "experiment", "tracking_uri"}`` once the run has ended successfully.
+            "experiment", "tracking_uri"}`` once the run has ended successfully (the URI
+            relative to ``root``, :func:`record_uri`).
         experiment: Experiment name; ``$MLFLOW_EXPERIMENT_NAME`` or ``floodrl`` by default.
 
     Yields:
         The active run. The pipeline run (:func:`pipeline_key`) is marked running meanwhile,
         finished after it and failed if the stage fails.
     """
-    mlflow.set_tracking_uri(tracking_uri(root))
+    open_store(root)
     name = experiment or os.environ.get("MLFLOW_EXPERIMENT_NAME") or DEFAULT_EXPERIMENT
     experiment_id = _ensure_experiment(name, root)
     client = MlflowClient()
@@ -303,7 +470,7 @@ def stage_run(stage: str, params: Mapping[str, Any], root: Path, scenario: str,
             "parent_run_id": parent,
             "experiment_id": experiment_id,
             "experiment": name,
-            "tracking_uri": redact_uri(tracking_uri(root)),
+            "tracking_uri": record_uri(root),
         })
 
 
@@ -498,7 +665,7 @@ def shared_run(stage: str, params: Mapping[str, Any], root: Path, scenario: str,
         tags: More tags of a created run.
         settle_s: Seconds to wait after publishing before reading the winner back.
     """
-    mlflow.set_tracking_uri(tracking_uri(root))
+    open_store(root)
     client = MlflowClient()
     published = registry.published()
     run_id = published if published and _run_alive(client, published) else None

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import json
+import shutil
 from pathlib import Path
 
 import mlflow
@@ -22,7 +24,13 @@ from floodrl.experiment.served_agent import (
     space_from_record,
     space_record,
 )
-from floodrl.experiment.tracking import stage_run
+from floodrl.experiment.tracking import (
+    ROOT_TAG,
+    log_artifacts,
+    open_store,
+    resolve_record_uri,
+    stage_run,
+)
 from floodrl.policy import FleetPolicy, policy_kwargs
 from floodrl.sim.fixtures import make_tile
 from floodrl.sim.vec_env import BatchedFleetVecEnv
@@ -106,3 +114,53 @@ def test_registered_model_loads_from_the_registry_and_predicts(
     version = client.get_model_version(REGISTERED_NAME, "2")
     assert version.tags["stage"] == "train" and version.tags["arch"] == "fast"
     assert "fleet policy" in client.get_registered_model(REGISTERED_NAME).description
+
+
+def _under(uri: str, root: Path) -> bool:
+    path = Path(uri.removeprefix("file://"))
+    return path.is_relative_to(root.resolve())
+
+
+def test_a_copied_repository_reads_and_writes_only_its_own_store(
+        trained: Path, tiles: list[Tile], tmp_path: Path,
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Runs, an artifact and a registered model logged in A; A copied to B and deleted: from B
+    every stored location is under B, the old artifact and the model load, new runs log to B."""
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    monkeypatch.delenv("MLFLOW_EXPERIMENT_NAME", raising=False)
+    a, b = tmp_path / "A", tmp_path / "B"
+    a.mkdir()
+    (a / "note.txt").write_text("from A")
+    record = a / "reports" / "mlflow" / "train.json"
+    with stage_run("train", {}, a, "synthetic", record=record, experiment="floodrl-test"):
+        log_artifacts([a / "note.txt"])
+        log_agent_model(trained, _params(), tiles, a)
+    saved = json.loads(record.read_text())
+    assert saved["tracking_uri"] == "sqlite:///mlflow.db"  # relative to the root
+    shutil.copytree(a, b)
+    shutil.rmtree(a)
+
+    uri = open_store(b)
+    assert uri == resolve_record_uri(saved["tracking_uri"], b)
+    assert uri == f"sqlite:///{b.resolve()}/mlflow.db"
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    experiment = client.get_experiment(saved["experiment_id"])
+    assert _under(experiment.artifact_location, b), experiment.artifact_location
+    assert experiment.tags[ROOT_TAG] == b.resolve().as_uri()
+    old_run = client.get_run(saved["run_id"])
+    assert _under(old_run.info.artifact_uri, b), old_run.info.artifact_uri
+    assert Path(client.download_artifacts(old_run.info.run_id, "note.txt",
+                                          str(tmp_path / "got"))).read_text() == "from A"
+    download = client.get_model_version_download_uri(REGISTERED_NAME, "1")
+    assert _under(download, b), download
+    model = mlflow.pyfunc.load_model(f"models:/{REGISTERED_NAME}/latest")
+    obs = _observations(tiles)
+    expected, _ = load_agent(trained, probe_env(_params(), tiles)).predict(obs, deterministic=True)
+    np.testing.assert_array_equal(model.predict(obs), expected)
+
+    (b / "new.txt").write_text("from B")
+    with stage_run("evaluate", {}, b, "synthetic", experiment="floodrl-test") as run:
+        log_artifacts([b / "new.txt"])
+    new_uri = client.get_run(run.info.run_id).info.artifact_uri
+    assert _under(new_uri, b) and (Path(new_uri.removeprefix("file://")) / "new.txt").is_file()
+    assert not a.exists()

@@ -81,6 +81,7 @@ def test_stage_run_logs_params_tags_metrics_and_records_the_run(
         run_id = run.info.run_id
     saved = json.loads(record.read_text())
     assert saved["stage"] == "train" and saved["run_id"] == run_id
+    assert saved["tracking_uri"] == "sqlite:///mlflow.db"  # the store inside the root, relative
     client = mlflow.MlflowClient(tracking_uri=tmp_tracking)
     got = client.get_run(run_id)
     assert got.data.params["reward.crash"] == "300.0"
@@ -250,3 +251,17 @@ def test_flatten_metrics_keeps_finite_numbers() -> None:
                 "best_baseline": {"method": "greedy_planner", "coverage": 0.7, "ok": True}}
     assert flatten_metrics(headline) == {"gain.agent_vs_lawnmower.discovery": 0.15,
                                          "best_baseline.coverage": 0.7}
+
+
+def test_committed_run_records_name_the_store_relative_to_the_root() -> None:
+    """A record kept in Git points at the clone's own store, wherever the clone lies."""
+    repo = Path(__file__).resolve().parents[2]
+    records = sorted((repo / "reports").glob("*/mlflow.json")) + sorted(
+        (repo / "reports" / "mlflow").glob("*.json"))
+    assert records
+    for path in records:
+        saved = json.loads(path.read_text())
+        for key in ("tracking_uri", "storage"):
+            if key in saved:
+                assert saved[key].startswith("sqlite:///"), (path, saved[key])
+                assert not saved[key].startswith("sqlite:////"), (path, saved[key])
