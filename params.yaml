@@ -168,7 +168,7 @@ figures:
   gif_fps: 12
   gif_every: 1                   # a GIF frame every this many decisions
   dpi: 110
-hpo:                             # multi-objective search (paper 4.1-4.2, 5.1): `dvc repro hpo/dvc.yaml`
+hpo:                             # multi-objective search (paper 4.1-4.2, 5.1): `dvc --cd hpo repro`
   study: floodrl-moo             # Optuna study name; a new search configuration needs a new name
   storage: null                  # null = sqlite:///hpo/optuna.db; postgresql://... lets workers join
   n_trials: 20                   # completed trials the study should hold (all workers together)

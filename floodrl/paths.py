@@ -56,7 +56,7 @@ FIGURE_FILES = {
 RUNS_DIR = Path("reports/mlflow")
 STUDY_DIR = Path("reports/study")  # pipeline/study.py: runs × seeds aggregated, no DVC stage
 
-# hpo (hpo/dvc.yaml, not part of the default pipeline)
+# hpo (hpo/dvc.yaml, a DVC project of its own: not part of the default pipeline)
 HPO_DIR = Path("hpo")
 HPO_DB = HPO_DIR / "optuna.db"
 HPO_WORK_DIR = HPO_DIR / "work"

@@ -1,11 +1,13 @@
-# The multi-objective search (paper 4.1-4.2, 5.1), kept out of the default `dvc repro`, which
-# only reads the dvc.yaml at the repository root. Run it with
-#   dvc repro hpo/dvc.yaml          (or: python -m pipeline.hpo [--storage URL] ...)
+# The multi-objective search (paper 4.1-4.2, 5.1), kept out of the default pipeline: hpo/ is a
+# DVC project of its own (hpo/.dvc, `dvc init --subdir`), which the project at the repository
+# root does not collect, so its `dvc status`, `dvc metrics show` and `dvc plots show` say
+# nothing about a search that never ran. Run it with
+#   dvc --cd hpo repro              (or: python -m pipeline.hpo [--storage URL] ...)
 # Extra workers on other machines: python -m pipeline.hpo --storage postgresql://... --search-only
+# The stage runs at the repository root (wdir: ..), where its paths are spelled. Its outputs are
+# uncached: DVC 3 caches no output outside its project.
 # The study itself (hpo/optuna.db) and trial work folders (hpo/work/) persist between runs and
 # are not DVC outputs, so an interrupted search continues where it stopped.
-# Until it has run, `dvc status` lists this stage's outputs as deleted (DVC checks every
-# dvc.yaml of the repository); `dvc status dvc.yaml` checks the default pipeline alone.
 stages:
   hpo:
     wdir: ..
@@ -91,7 +93,8 @@ stages:
           cache: false
       - reports/hpo/mlflow.json:
           cache: false
-      - models/hpo_agent.zip
+      - models/hpo_agent.zip:
+          cache: false
       # Plain outs, not metrics/plots: DVC reads every dvc.yaml of the repository, so on a clone
       # where the search never ran, declared metrics/plots made every `dvc metrics show` and
       # `dvc plots show` warn "failed to load". The selection and front are in the HPO report.

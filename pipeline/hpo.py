@@ -1,4 +1,4 @@
-"""DVC stage ``hpo`` (``dvc repro hpo/dvc.yaml``): multi-objective search, Pareto front, Fig. 4.
+"""DVC stage ``hpo`` (``dvc --cd hpo repro``): multi-objective search, Pareto front, Fig. 4.
 
 Usage::
 

@@ -67,3 +67,38 @@ def test_push_and_pull_with_the_project_config(tmp_path: Path) -> None:
     shutil.rmtree(repo / ".dvc" / "cache")
     run(DVC, "pull", "-q")
     assert (repo / "data.txt").read_text() == "flood\n"
+
+
+HPO_OUTS = ("reports/hpo/", "models/hpo_agent.zip")
+
+
+@pytest.mark.skipif(not DVC.is_file() or shutil.which("git") is None, reason="needs dvc and git")
+def test_status_of_a_fresh_clone_says_nothing_of_the_unrun_search(tmp_path: Path) -> None:
+    """``hpo/`` is a DVC project of its own: the root's ``dvc status`` leaves the never-run
+    search out, while ``dvc --cd hpo status`` still sees its stage (and its missing outputs)."""
+    repo = tmp_path / "clone"
+    listed = subprocess.run(["git", "ls-files", "-co", "--exclude-standard", "-z"], cwd=REPO,
+                            capture_output=True, check=True).stdout.decode().split("\0")
+    for rel in filter(None, listed):
+        if (REPO / rel).is_file() and not rel.startswith(("reports/hpo/", "models/")):
+            (repo / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(REPO / rel, repo / rel)
+    env = {**os.environ, "DVC_NO_ANALYTICS": "1", "GIT_AUTHOR_NAME": "t",
+           "GIT_AUTHOR_EMAIL": "t@example.org", "GIT_COMMITTER_NAME": "t",
+           "GIT_COMMITTER_EMAIL": "t@example.org"}
+
+    def run(*args: str | Path) -> str:
+        done = subprocess.run([str(a) for a in args], cwd=repo, text=True, capture_output=True,
+                              env=env, timeout=300, check=False)
+        assert done.returncode == 0, done.stdout + done.stderr
+        return done.stdout + done.stderr
+
+    run("git", "init", "-q")
+    run("git", "add", "-A")
+    run("git", "commit", "-qm", "clone")
+    root_status = run(DVC, "status")
+    assert "tiles" in root_status  # the default pipeline's own outputs are missing, as they are
+    assert not [line for line in root_status.splitlines() if any(o in line for o in HPO_OUTS)]
+    assert "hpo/dvc.yaml" not in root_status
+    hpo_status = run(DVC, "--cd", "hpo", "status")
+    assert "reports/hpo/trials.csv" in hpo_status and "models/hpo_agent.zip" in hpo_status
