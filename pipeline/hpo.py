@@ -10,7 +10,7 @@ completed trials (SQLite under ``hpo/``), writes ``reports/hpo/pareto_front.csv`
 front's candidates and draws ``reports/hpo/fig4_candidates.png``. Several machines: start a
 PostgreSQL database, run ``python -m pipeline.hpo --storage postgresql://user:pw@host/db
 --search-only`` on each, then ``python -m pipeline.hpo --storage ... --select-only`` once.
-Browse the study with ``optuna-dashboard <storage-url>``.
+Browse the study with ``python -m pipeline.hpo_dashboard [--db URL]`` (checked first, on 127.0.0.1).
 """
 
 from __future__ import annotations
