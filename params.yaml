@@ -147,6 +147,12 @@ train:
   exit_samples: 6                #   exit_starts training starts, distilled (exit_epochs passes
   exit_epochs: 3                 #   at exit_lr); each round validated (0 = none)
   exit_lr: 0.0003
+  grpo_iterations: 0             # group-relative updates after the clone: grpo_samples sampled
+  grpo_starts: 32                #   flights (shield on) and one argmax flight from each of
+  grpo_samples: 8                #   grpo_starts training starts; advantage = return standardised
+  grpo_epochs: 3                 #   in its group; clipped surrogate + grpo_kl * KL(clone || policy)
+  grpo_lr: 0.0001                #   at grpo_lr; each iteration validated (0 = none)
+  grpo_kl: 0.05
   torch_threads: 0               # 0 = one per core (OpenMP waits passively, see floodrl.experiment)
   tile_cache: 64                 # training tiles held in memory at once (~5 MB each), read from the store as drawn
   device: auto                   # auto (CUDA when present) | cpu | cuda

@@ -672,6 +672,14 @@ class Train:
         exit_samples: Sampled flights of the policy per start (beside one of the teacher).
         exit_epochs: Passes over a round's kept flights.
         exit_lr: Adam step size of those passes.
+        grpo_iterations: Group-relative iterations after the clone (and expert iteration)
+            (:mod:`floodrl.experiment.group_relative`), each validated like a PPO step
+            (0 = none). Their decisions count towards ``total_timesteps``.
+        grpo_starts: Training starts flown per iteration.
+        grpo_samples: Sampled flights per start (a group; at least 2), beside one argmax flight.
+        grpo_epochs: Passes over an iteration's sampled decisions.
+        grpo_lr: Adam step size of those passes.
+        grpo_kl: Weight of ``KL(clone ‖ policy)`` in the update (nats).
         critic_warmup_steps: PPO decisions during which only the value head learns (the
             policy and the shared feature extractor frozen), so that the first updates of a
             cloned policy do not follow the advantages of an untrained critic.
@@ -713,6 +721,12 @@ class Train:
     exit_samples: PositiveInt = 6
     exit_epochs: PositiveInt = 3
     exit_lr: PositiveFloat = 3e-4
+    grpo_iterations: NonNegativeInt = 0
+    grpo_starts: PositiveInt = 32
+    grpo_samples: Annotated[Int, Field(ge=2)] = 8
+    grpo_epochs: PositiveInt = 3
+    grpo_lr: PositiveFloat = 1e-4
+    grpo_kl: NonNegativeFloat = 0.05
     critic_warmup_steps: NonNegativeInt = 0
     torch_threads: NonNegativeInt = 0
     tile_cache: PositiveInt = 64

@@ -140,7 +140,8 @@ def best_of_k(policy: Any, teacher: Teacher, tiles: Sequence[Tile], params: Para
     for _ in range(rounds):
         seeds = rng.integers(2**31, size=group)
         tile_index = rng.choice(len(distinct), size=group, p=weights)
-        returns, flights, flown = _fly(sim, controller, policy, seeds, tile_index, k, resample)
+        returns, flights, flown = fly_starts(sim, controller, policy, seeds, tile_index, k,
+                                             resample)
         decisions += flown
         for j in range(group):
             samples = returns[group + j * k: group + (j + 1) * k]
@@ -168,7 +169,7 @@ def best_of_k(policy: Any, teacher: Teacher, tiles: Sequence[Tile], params: Para
                         lengths=np.array([len(flight) for flight in kept], np.int64))
 
 
-def _fly(sim: FleetSimulator, controller: Any, policy: Any, seeds: NDArray[np.int64],
+def fly_starts(sim: FleetSimulator, controller: Any, policy: Any, seeds: NDArray[np.int64],
          tile_index: NDArray[np.int64], k: int,
          resample: Callable[[th.Tensor], th.Tensor] | None
          ) -> tuple[NDArray[np.float64], list[list[tuple[Any, Any, Any]]], int]:

@@ -22,6 +22,7 @@ keeping, checkpoints) is done by the callbacks of :mod:`floodrl.experiment.callb
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import os
@@ -62,6 +63,7 @@ from floodrl.experiment.callbacks import (
     new_state,
 )
 from floodrl.experiment.expert_iteration import best_of_k
+from floodrl.experiment.group_relative import fly_groups, group_relative_update
 from floodrl.experiment.imitation import clone_behaviour, collect_demonstrations
 from floodrl.experiment.methods import imitation_teacher, lawnmower_factory
 from floodrl.experiment.prior_channels import (
@@ -341,6 +343,11 @@ def train_agent(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params: 
         if teacher is None:
             raise ValueError(f"train.exit_iterations={cfg.exit_iterations}: no teacher was given")
         _expert_iteration(model, train_tiles, params, teacher, validation)
+    if not resuming and cfg.grpo_iterations:
+        _group_relative(model, train_tiles, params, validation)
+    if not resuming and (cfg.exit_iterations or cfg.grpo_iterations):
+        # The search phases' decisions count towards train.total_timesteps.
+        remaining = cfg.total_timesteps - int(model.num_timesteps)
     if remaining > 0:
         model.learn(total_timesteps=remaining, callback=callbacks,
                     reset_num_timesteps=False, log_interval=1, progress_bar=False)
@@ -410,6 +417,43 @@ def _expert_iteration(model: PPO, train_tiles: Sequence[Tile], params: Params,
     validation.state["next_eval"] = int(model.num_timesteps) + cfg.eval_every_steps
 
 
+def _group_relative(model: PPO, train_tiles: Sequence[Tile], params: Params,
+                    validation: ValidationCallback) -> None:
+    """``train.grpo_iterations`` group-relative updates
+    (:mod:`floodrl.experiment.group_relative`) against the frozen start (the clone), each
+    followed by a validation at the decisions flown so far; the start is validated first."""
+    cfg = params.train
+    validation.init_callback(model)
+    validation.num_timesteps = int(model.num_timesteps)
+    if not validation.history:
+        validation.validate()
+    tiles = training_tile_list(train_tiles, params)
+    extractor = model.policy.features_extractor
+    resample = extractor.resample if isinstance(extractor, LateFusionExtractor) else None
+    reference = copy.deepcopy(model.policy)
+    reference.set_training_mode(False)
+    for parameter in reference.parameters():
+        parameter.requires_grad_(False)
+    for it in range(cfg.grpo_iterations):
+        seed = cfg.seed + 2000 + it
+        batch = fly_groups(model.policy, tiles, params, cfg.grpo_starts, cfg.grpo_samples, seed,
+                           resample=resample, progress=cfg.progress_bar)
+        fit = group_relative_update(model.policy, reference, batch, cfg.grpo_epochs,
+                                    params.ppo.batch_size, cfg.grpo_lr, params.ppo.clip_range,
+                                    cfg.grpo_kl, seed)
+        model.num_timesteps += batch.decisions
+        log_metrics({"grpo/sample_return": batch.sample_return,
+                     "grpo/argmax_return": batch.argmax_return,
+                     "grpo/kl_to_clone": fit["kl"], "grpo/clip_fraction": fit["clip_fraction"]},
+                    step=model.num_timesteps)
+        print(f"GRPO {it + 1}/{cfg.grpo_iterations}: sampled return {batch.sample_return:.1f}, "
+              f"argmax {batch.argmax_return:.1f}, KL to the clone {fit['kl']:.4f}",
+              file=sys.stderr, flush=True)
+        validation.num_timesteps = int(model.num_timesteps)
+        validation.validate()
+    validation.state["next_eval"] = int(model.num_timesteps) + cfg.eval_every_steps
+
+
 def _imitate(model: PPO, train_tiles: Sequence[Tile], params: Params,
              teacher: Callable[[Sequence[Any]], Any] | None) -> dict[str, Any]:
     """Behaviour-clone ``teacher`` into ``model.policy`` (``train.imitation``)."""
@@ -455,17 +499,26 @@ def _imitate(model: PPO, train_tiles: Sequence[Tile], params: Params,
 
 def agent_label(params: Params, result: TrainResult) -> str:
     """What made the kept agent: ``PPO`` (from scratch), ``clone`` (the kept model is the
-    step-0 clone), ``clone + ExIt``, ``clone + PPO`` or ``clone + ExIt + PPO``."""
+    step-0 clone), or the clone and the phases up to the kept one, in order: ``clone + ExIt``,
+    ``clone + GRPO``, ``clone + ExIt + GRPO``, ``clone + PPO``, ``clone + ExIt + GRPO + PPO``…"""
     step = result.best["step"]
     if params.train.imitation == "none":
         return "PPO" if step > 0 else "untrained"
     name = f"{params.train.imitation} clone"
     if step <= 0:
         return name
-    exit_steps = [row["step"] for row in result.history[1:params.train.exit_iterations + 1]]
-    if params.train.exit_iterations and step <= max(exit_steps, default=0.0):
-        return f"{name} + ExIt"
-    return f"{name} + ExIt + PPO" if params.train.exit_iterations else f"{name} + PPO"
+    cfg = params.train
+    phases = [("ExIt", cfg.exit_iterations), ("GRPO", cfg.grpo_iterations)]
+    label, first = name, 1
+    for phase, rounds in phases:
+        if not rounds:
+            continue
+        label += f" + {phase}"
+        steps = [row["step"] for row in result.history[first:first + rounds]]
+        first += rounds
+        if step <= max(steps, default=0.0):
+            return label
+    return f"{label} + PPO"
 
 
 def training_inputs(params: Params, root: Path) -> tuple[LazyTiles, list[Tile], PriorModel]:
