@@ -680,6 +680,8 @@ class Train:
         grpo_epochs: Passes over an iteration's sampled decisions.
         grpo_lr: Adam step size of those passes.
         grpo_kl: Weight of ``KL(clone ‖ policy)`` in the update (nats).
+        min_val_gain: Validation discovery (a fraction) a later checkpoint must add to the kept
+            one to replace it: validations on a few tiles differ by about a point from noise.
         critic_warmup_steps: PPO decisions during which only the value head learns (the
             policy and the shared feature extractor frozen), so that the first updates of a
             cloned policy do not follow the advantages of an untrained critic.
@@ -727,6 +729,7 @@ class Train:
     grpo_epochs: PositiveInt = 3
     grpo_lr: PositiveFloat = 1e-4
     grpo_kl: NonNegativeFloat = 0.05
+    min_val_gain: Fraction = 0.0
     critic_warmup_steps: NonNegativeInt = 0
     torch_threads: NonNegativeInt = 0
     tile_cache: PositiveInt = 64

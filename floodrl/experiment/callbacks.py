@@ -303,15 +303,17 @@ class KeepBestCallback(BaseCallback):
         state: The shared checkpoint state (``best``).
         max_crash_rate: ``train.max_crash_rate``.
         min_coverage: The least coverage of a qualifying row (:func:`coverage_floor`).
+        min_gain: ``train.min_val_gain``: the discovery a row must add to the kept one.
     """
 
     def __init__(self, checkpoint_dir: Path, state: CheckpointState, max_crash_rate: float,
-                 min_coverage: float) -> None:
+                 min_coverage: float, min_gain: float = 0.0) -> None:
         super().__init__()
         self.dir = checkpoint_dir
         self.state = state
         self.max_crash_rate = max_crash_rate
         self.min_coverage = min_coverage
+        self.min_gain = min_gain
 
     @property
     def best(self) -> dict[str, float] | None:
@@ -323,7 +325,8 @@ class KeepBestCallback(BaseCallback):
         parent = self.parent
         assert isinstance(parent, ValidationCallback) and parent.last_row is not None
         row = parent.last_row
-        if is_better(row, self.state.get("best"), self.max_crash_rate, self.min_coverage):
+        if is_better(row, self.state.get("best"), self.max_crash_rate, self.min_coverage,
+                     self.min_gain):
             self.state["best"] = row
             write_atomic(self.dir / BEST_FILE, lambda tmp: self.model.save(tmp, exclude=_UNSAVED))
         return True

@@ -323,7 +323,8 @@ def train_agent(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params: 
     planned = int(model.num_timesteps) + max(0, -(-remaining // rollout)) * rollout
     progress = ProgressCallback(planned, enabled=cfg.progress_bar)
     keep_best = KeepBestCallback(checkpoint_dir, state, cfg.max_crash_rate,
-                                 coverage_floor(state.get("baseline"), cfg.max_coverage_deficit))
+                                 coverage_floor(state.get("baseline"), cfg.max_coverage_deficit),
+                                 cfg.min_val_gain)
     validation = ValidationCallback(val_tiles, params, state, clock, callback_after_eval=keep_best,
                                     progress=progress,
                                     validate_at_start=bool(state.get("imitation")))

@@ -65,12 +65,15 @@ def _score(row: Mapping[str, float]) -> float:
 
 
 def is_better(row: Mapping[str, float], best: Mapping[str, float] | None,
-              max_crash_rate: float, min_coverage: float = -math.inf) -> bool:
+              max_crash_rate: float, min_coverage: float = -math.inf,
+              min_gain: float = 0.0) -> bool:
     """Whether validation ``row`` beats ``best``.
 
     A validation *qualifies* when its crash rate is at most ``max_crash_rate`` and its coverage
     at least ``min_coverage``; a qualifying one beats one that does not; among qualifying ones
-    the higher discovery wins; among the others the lower crash rate, then the higher coverage.
+    the higher discovery wins, by more than ``min_gain`` (a fraction: a gain within the
+    validation's noise does not replace the kept model); among the others the lower crash rate,
+    then the higher coverage.
     """
     if best is None:
         return True
@@ -86,4 +89,4 @@ def is_better(row: Mapping[str, float], best: Mapping[str, float] | None,
         if row["crash_rate"] != best["crash_rate"]:
             return row["crash_rate"] < best["crash_rate"]
         return (row.get("coverage") or 0.0) > (best.get("coverage") or 0.0)
-    return _score(row) > _score(best)
+    return _score(row) > _score(best) + min_gain

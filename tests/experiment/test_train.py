@@ -189,6 +189,15 @@ def test_is_better_prefers_safe_then_discovering() -> None:
     assert is_better({**narrow, "coverage": 0.57}, narrow, 0.05, min_coverage=0.58)
 
 
+def test_a_gain_within_the_margin_does_not_replace_the_kept_model() -> None:
+    kept = {"crash_rate": 0.0, "coverage": 0.7, "discovery": 0.913}
+    assert is_better({**kept, "discovery": 0.914}, kept, 0.05)  # no margin: any gain
+    assert not is_better({**kept, "discovery": 0.914}, kept, 0.05, min_gain=0.01)
+    assert not is_better({**kept, "discovery": 0.923}, kept, 0.05, min_gain=0.01)
+    assert is_better({**kept, "discovery": 0.924}, kept, 0.05, min_gain=0.01)
+    assert is_better({**kept, "discovery": 0.5}, None, 0.05, min_gain=0.01)  # the first is kept
+
+
 def test_params_out_of_range_are_refused() -> None:
     with pytest.raises(ConfigError, match="train.total_timesteps"):
         from_dict(Train, {"total_timesteps": 0}, "train")
