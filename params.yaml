@@ -161,7 +161,7 @@ train:
   max_crash_rate: 0.05           # a validation above this crash rate is not "best" if any is below
   max_coverage_deficit: 0.02     # ...nor one covering > 2 points less than the Lawnmower on val
   min_val_gain: 0.01             # a later validation replaces the kept model only if it finds 1 point
-                                 #   more (a 0.1-point gain at step 2,048 was kept and lost 4.6 on test)
+                                 #   more (or, below the coverage floor, covers 1 point more)
   checkpoint_every_steps: 20000  # resumable checkpoints in models/checkpoints (persisted)
   progress_bar: true
 evaluate:

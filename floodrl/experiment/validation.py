@@ -73,7 +73,7 @@ def is_better(row: Mapping[str, float], best: Mapping[str, float] | None,
     at least ``min_coverage``; a qualifying one beats one that does not; among qualifying ones
     the higher discovery wins, by more than ``min_gain`` (a fraction: a gain within the
     validation's noise does not replace the kept model); among the others the lower crash rate,
-    then the higher coverage.
+    then the higher coverage, again by more than ``min_gain``.
     """
     if best is None:
         return True
@@ -88,5 +88,5 @@ def is_better(row: Mapping[str, float], best: Mapping[str, float] | None,
     if not ok:
         if row["crash_rate"] != best["crash_rate"]:
             return row["crash_rate"] < best["crash_rate"]
-        return (row.get("coverage") or 0.0) > (best.get("coverage") or 0.0)
+        return (row.get("coverage") or 0.0) > (best.get("coverage") or 0.0) + min_gain
     return _score(row) > _score(best) + min_gain

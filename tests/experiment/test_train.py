@@ -196,6 +196,13 @@ def test_a_gain_within_the_margin_does_not_replace_the_kept_model() -> None:
     assert not is_better({**kept, "discovery": 0.923}, kept, 0.05, min_gain=0.01)
     assert is_better({**kept, "discovery": 0.924}, kept, 0.05, min_gain=0.01)
     assert is_better({**kept, "discovery": 0.5}, None, 0.05, min_gain=0.01)  # the first is kept
+    # Below the coverage floor the rows are ranked by coverage, with the same margin: the
+    # a30c705 repro kept a checkpoint 0.04 coverage points above its clone and lost 4.6 on test.
+    clone = {"crash_rate": 0.0, "coverage": 0.707137, "discovery": 0.913164}
+    step_2048 = {"crash_rate": 0.0, "coverage": 0.707565, "discovery": 0.914252}
+    assert is_better(step_2048, clone, 0.05, min_coverage=0.709)
+    assert not is_better(step_2048, clone, 0.05, min_coverage=0.709, min_gain=0.01)
+    assert is_better({**clone, "coverage": 0.72}, clone, 0.05, min_coverage=0.73, min_gain=0.01)
 
 
 def test_params_out_of_range_are_refused() -> None:
