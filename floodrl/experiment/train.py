@@ -382,6 +382,20 @@ def train_agent(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params: 
                        baseline=dict(state.get("baseline") or {}))
 
 
+def _start_search_phase(model: PPO, train_tiles: Sequence[Tile], params: Params,
+                        validation: ValidationCallback
+                        ) -> tuple[Sequence[Tile], Callable[[th.Tensor], th.Tensor] | None]:
+    """Bind ``validation`` to ``model``, validate the start if nothing was yet, and return the
+    training tiles as PPO draws them and the policy's input resampler (None without one)."""
+    validation.init_callback(model)
+    validation.num_timesteps = int(model.num_timesteps)
+    if not validation.history:
+        validation.validate()
+    extractor = model.policy.features_extractor
+    resample = extractor.resample if isinstance(extractor, LateFusionExtractor) else None
+    return training_tile_list(train_tiles, params), resample
+
+
 def _expert_iteration(model: PPO, train_tiles: Sequence[Tile], params: Params,
                       teacher: Callable[[Sequence[Any]], Any],
                       validation: ValidationCallback) -> None:
@@ -389,13 +403,7 @@ def _expert_iteration(model: PPO, train_tiles: Sequence[Tile], params: Params,
     (:mod:`floodrl.experiment.expert_iteration`), each followed by a validation at the
     decisions flown so far (``model.num_timesteps``); the start is validated first."""
     cfg = params.train
-    validation.init_callback(model)
-    validation.num_timesteps = int(model.num_timesteps)
-    if not validation.history:
-        validation.validate()
-    tiles = training_tile_list(train_tiles, params)
-    extractor = model.policy.features_extractor
-    resample = extractor.resample if isinstance(extractor, LateFusionExtractor) else None
+    tiles, resample = _start_search_phase(model, train_tiles, params, validation)
     for round_ in range(cfg.exit_iterations):
         found = best_of_k(model.policy, teacher, tiles, params, cfg.exit_starts,
                           cfg.exit_samples, cfg.seed + 1000 + round_, resample=resample,
@@ -424,13 +432,7 @@ def _group_relative(model: PPO, train_tiles: Sequence[Tile], params: Params,
     (:mod:`floodrl.experiment.group_relative`) against the frozen start (the clone), each
     followed by a validation at the decisions flown so far; the start is validated first."""
     cfg = params.train
-    validation.init_callback(model)
-    validation.num_timesteps = int(model.num_timesteps)
-    if not validation.history:
-        validation.validate()
-    tiles = training_tile_list(train_tiles, params)
-    extractor = model.policy.features_extractor
-    resample = extractor.resample if isinstance(extractor, LateFusionExtractor) else None
+    tiles, resample = _start_search_phase(model, train_tiles, params, validation)
     reference = copy.deepcopy(model.policy)
     reference.set_training_mode(False)
     for parameter in reference.parameters():
