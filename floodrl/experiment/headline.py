@@ -3,16 +3,24 @@
 ``reports/metrics.json`` (:func:`floodrl.experiment.stats.summarize`) holds about 300 numbers
 (five methods × ten metrics × three tile groups × mean and interval) and
 ``reports/eval/paired.json`` as many again; they stay plain outputs of the ``evaluate`` stage.
-:func:`headline` keeps what a reader compares across experiments, over all test episodes:
+:func:`headline` keeps what a reader compares across experiments, over all test episodes,
+grouped by metric (``discovery``, ``coverage``, ``crash_rate``; fractions in [0, 1]):
 
-- ``agent``, ``lawnmower`` and ``best_baseline``: ``discovery``, ``coverage`` and
-  ``crash_rate`` (episode means, fractions in [0, 1]); ``best_baseline.method`` names the fitted
-  baseline (neither the agent nor the Lawnmower) with the highest mean discovery;
-- ``gain.agent_vs_lawnmower`` and ``gain.agent_vs_best_baseline``: the *paired* difference
-  agent − reference over episodes flown on the same ``(tile_id, seed)``
-  (:func:`floodrl.experiment.stats.paired_differences`), with ``<metric>_ci95``, the half-width
-  of its confidence interval at ``evaluate.confidence`` (the key keeps the name ``ci95`` at any
-  level, as in ``reports/metrics.json``).
+- ``<metric>.agent``, ``<metric>.lawnmower`` and ``<metric>.best_baseline``: episode means of
+  the agent, the Lawnmower and the fitted baseline (neither of them) with the highest mean
+  discovery, which the string ``best_baseline`` names;
+- ``<metric>.gain`` (discovery and coverage): the *paired* difference agent − Lawnmower over
+  episodes flown on the same ``(tile_id, seed)``
+  (:func:`floodrl.experiment.stats.paired_differences`), and ``<metric>.gain_ci95``, the
+  half-width of its confidence interval at ``evaluate.confidence`` (the key keeps the name
+  ``ci95`` at any level, as in ``reports/metrics.json``);
+- ``discovery.gain_vs_best`` and ``discovery.gain_vs_best_ci95``: the same against the best
+  baseline.
+
+The keys are short and the discovery ones come first because ``dvc exp show`` lays them out
+left to right in file order, each column as wide as its name: in a 120-column terminal the
+pager's first screen holds the experiment, its date and ``discovery.agent``,
+``discovery.lawnmower``, ``discovery.gain`` and ``discovery.gain_ci95``.
 
 Values are rounded to :data:`DIGITS` decimals, so a ``dvc metrics diff`` shows results that
 changed, not float noise.
@@ -29,10 +37,12 @@ import pandas as pd
 from floodrl.experiment.methods import AGENT, LAWNMOWER
 from floodrl.experiment.stats import paired_differences
 
-# The absolute metrics of each method kept in the headline (keys of reports/metrics.json).
-ABSOLUTE = ("discovery", "coverage", "crash_rate")
-# The paired gains kept, per reference: agent − Lawnmower and agent − best baseline.
-GAINS = {LAWNMOWER: ("discovery", "coverage"), "best_baseline": ("discovery",)}
+# The metrics of the headline, in ``dvc exp show``'s left-to-right order.
+METRICS = ("discovery", "coverage", "crash_rate")
+# The metrics whose paired gain agent − Lawnmower is kept, and those also against the best
+# baseline.
+GAIN_VS_LAWNMOWER = ("discovery", "coverage")
+GAIN_VS_BEST = ("discovery",)
 # Decimals kept (fractions: 0.01 percentage points).
 DIGITS = 4
 # The tile group of reports/metrics.json the headline reads (every test episode).
@@ -73,10 +83,11 @@ def headline(summary: Mapping[str, Mapping[str, Mapping[str, Mapping[str, float 
         confidence: Level of the gain intervals, in (0, 1) (``evaluate.confidence``).
 
     Returns:
-        ``{"gain": {"agent_vs_lawnmower": {...}, "agent_vs_best_baseline": {...}},
-        "agent": {...}, "lawnmower": {...}, "best_baseline": {..., "method": name}}``: 15
-        numbers and a name; ``best_baseline`` and its gain are left out where no baseline was
-        flown.
+        ``{"discovery": {"agent", "lawnmower", "gain", "gain_ci95", "best_baseline",
+        "gain_vs_best", "gain_vs_best_ci95"}, "coverage": {"agent", "lawnmower", "gain",
+        "gain_ci95", "best_baseline"}, "crash_rate": {"agent", "lawnmower", "best_baseline"},
+        "best_baseline": name}``: 15 numbers and a name; the best baseline's keys are left out
+        where no baseline was flown.
 
     Raises:
         ValueError: If the summary lacks the agent or the Lawnmower, or the table a key column.
@@ -86,22 +97,27 @@ def headline(summary: Mapping[str, Mapping[str, Mapping[str, Mapping[str, float 
         if method not in group:
             raise ValueError(f"reports/metrics.json: no {GROUP!r} results of {method!r}")
     best = best_baseline(summary)
-    # The gains first: ``dvc exp show`` lists a metrics file's keys in file order, left to right.
-    out: dict[str, Any] = {"gain": {}}
-    references = {LAWNMOWER: LAWNMOWER, "best_baseline": best}
-    for reference, metrics in GAINS.items():
-        against = references[reference]
-        if against is None:
-            continue
-        pair = episodes[episodes["method"].isin((AGENT, against))]
-        diff = paired_differences(pair, against, confidence, metrics, groups=(GROUP,))
-        agent = diff[GROUP][AGENT]
-        out["gain"][f"agent_vs_{reference}"] = {
-            key: _round(agent[metric][stat]) for metric in metrics
-            for key, stat in ((metric, "mean"), (f"{metric}_ci95", "ci95"))}
-    for name, flown in ((AGENT, AGENT), *references.items()):
-        if flown is not None:
-            out[name] = {metric: _round(group[flown][metric]["mean"]) for metric in ABSOLUTE}
+    gains: dict[str, dict[str, dict[str, float | None]]] = {}
+    for key, against, metrics in (("gain", LAWNMOWER, GAIN_VS_LAWNMOWER),
+                                  ("gain_vs_best", best, GAIN_VS_BEST)):
+        if against is not None:
+            pair = episodes[episodes["method"].isin((AGENT, against))]
+            gains[key] = paired_differences(pair, against, confidence, metrics,
+                                            groups=(GROUP,))[GROUP][AGENT]
+    out: dict[str, Any] = {}
+    for metric in METRICS:
+        block: dict[str, float | None] = {
+            AGENT: _round(group[AGENT][metric]["mean"]),
+            LAWNMOWER: _round(group[LAWNMOWER][metric]["mean"])}
+        if "gain" in gains and metric in GAIN_VS_LAWNMOWER:
+            block["gain"] = _round(gains["gain"][metric]["mean"])
+            block["gain_ci95"] = _round(gains["gain"][metric]["ci95"])
+        if best is not None:
+            block["best_baseline"] = _round(group[best][metric]["mean"])
+        if "gain_vs_best" in gains and metric in GAIN_VS_BEST:
+            block["gain_vs_best"] = _round(gains["gain_vs_best"][metric]["mean"])
+            block["gain_vs_best_ci95"] = _round(gains["gain_vs_best"][metric]["ci95"])
+        out[metric] = block
     if best is not None:
-        out["best_baseline"]["method"] = best
+        out["best_baseline"] = best
     return out
