@@ -1,5 +1,16 @@
 # Every number the paper fixes is a default here (Thoma et al., sections 2-5).
 # One section per concern; stages list the keys they read in dvc.yaml.
+# reward comes first: `dvc exp show` lists params in file order, right after the headline.
+reward:                          # paper values in floodrl.config.Reward; tuned on the val tiles:
+  pixel: 0.0015                  #   paper 1e-4 (the agent then gave up 8 points of coverage)
+  flood: 0.002                   #   paper 0.02, 0.05, 0.10: the flood term outweighed damage
+  damaged: 0.1                   #   30:1 on flooded tiles
+  destroyed: 0.15
+  survival: 0.01
+  time: 0.005
+  crash: 500.0
+  completion: 50.0
+  target_min_grade: 1            # damage grade counted as a target (1 possibly damaged .. 3 destroyed)
 data:
   scenario: synthetic            # synthetic | ahr2021 | local
   seed: 2021
@@ -81,16 +92,6 @@ observation:
                                  #   flood extent over 800 m, damage grades only inside the footprint
   context_window_m: 2400.0       # not in the paper (null = none): 2 more channels per drone, the
                                  #   damage prior (fitted on the train tiles) and coverage over 2.4 km
-reward:                          # paper values in floodrl.config.Reward; tuned on the val tiles:
-  pixel: 0.0015                  #   paper 1e-4 (the agent then gave up 8 points of coverage)
-  flood: 0.002                   #   paper 0.02, 0.05, 0.10: the flood term outweighed damage
-  damaged: 0.1                   #   30:1 on flooded tiles
-  destroyed: 0.15
-  survival: 0.01
-  time: 0.005
-  crash: 500.0
-  completion: 50.0
-  target_min_grade: 1            # damage grade counted as a target (1 possibly damaged .. 3 destroyed)
 spawn:
   train: uniform_sector
   test: gaussian_formation

@@ -271,7 +271,7 @@ def run_evaluate(params: Params, root: Path, progress: bool = True) -> dict[str,
                 parts = {}
             log_pipeline_metrics(flatten_metrics(summary_headline))
             if "best_baseline" in summary_headline:
-                set_tags({"best_baseline": str(summary_headline["best_baseline"]["method"])})
+                set_tags({"best_baseline": str(summary_headline["best_baseline"])})
             log_metrics({"eval_wall_s": wall, "n_episodes": float(len(table.rows))})
             _log_methods(method_metrics(summary, paired, parts), table.rows)
             log_artifacts([out[path] for path in (paths.METRICS, paths.HEADLINE, paths.PAIRED,

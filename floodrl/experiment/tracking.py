@@ -259,12 +259,12 @@ def flatten_metrics(values: Mapping[str, Any], prefix: str = "") -> dict[str, fl
     """The finite numbers of nested mappings under dotted keys (text, None and NaN left out).
 
     Args:
-        values: e.g. ``reports/headline.json``: ``{"gain": {"agent_vs_lawnmower":
-            {"discovery": 0.15}}, "best_baseline": {"method": "greedy_planner"}}``.
+        values: e.g. ``reports/headline.json``: ``{"discovery": {"gain": 0.15},
+            "best_baseline": "greedy_planner"}``.
         prefix: Prepended to every key.
 
     Returns:
-        e.g. ``{"gain.agent_vs_lawnmower.discovery": 0.15}``.
+        e.g. ``{"discovery.gain": 0.15}``.
     """
     flat: dict[str, float] = {}
     for key, value in values.items():

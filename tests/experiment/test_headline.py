@@ -46,35 +46,48 @@ def test_headline_keys_values_and_best_baseline() -> None:
                           "greedy_planner": 0.75})
     summary = summarize(episodes)
     out = headline(summary, episodes, 0.95)
-    assert list(out) == ["gain", "agent", "lawnmower", "best_baseline"]  # gains leftmost
-    assert out["best_baseline"]["method"] == "greedy_planner"
-    assert set(out["gain"]) == {"agent_vs_lawnmower", "agent_vs_best_baseline"}
-    assert set(out["gain"]["agent_vs_lawnmower"]) == {"discovery", "discovery_ci95", "coverage",
-                                                       "coverage_ci95"}
+    # Grouped by metric, discovery leftmost in ``dvc exp show``, and within it the agent, the
+    # Lawnmower and the gain with its interval first.
+    assert list(out) == ["discovery", "coverage", "crash_rate", "best_baseline"]
+    assert list(out["discovery"]) == ["agent", "lawnmower", "gain", "gain_ci95", "best_baseline",
+                                      "gain_vs_best", "gain_vs_best_ci95"]
+    assert list(out["coverage"]) == ["agent", "lawnmower", "gain", "gain_ci95", "best_baseline"]
+    assert list(out["crash_rate"]) == ["agent", "lawnmower", "best_baseline"]
+    assert out["best_baseline"] == "greedy_planner"
     assert len(_numbers(out)) == 15
     paired = paired_differences(episodes, "lawnmower")["all"]["agent"]["discovery"]
-    assert out["gain"]["agent_vs_lawnmower"]["discovery"] == pytest.approx(paired["mean"],
-                                                                          abs=1e-4)
-    assert out["gain"]["agent_vs_lawnmower"]["discovery_ci95"] == pytest.approx(paired["ci95"],
-                                                                               abs=1e-4)
-    assert out["gain"]["agent_vs_best_baseline"]["discovery"] == pytest.approx(0.05, abs=0.01)
-    assert out["agent"]["crash_rate"] == pytest.approx(1 / 12, abs=1e-4)
-    assert out["lawnmower"]["discovery"] == pytest.approx(
+    assert out["discovery"]["gain"] == pytest.approx(paired["mean"], abs=1e-4)
+    assert out["discovery"]["gain_ci95"] == pytest.approx(paired["ci95"], abs=1e-4)
+    assert out["discovery"]["gain_vs_best"] == pytest.approx(0.05, abs=0.01)
+    assert out["discovery"]["best_baseline"] == pytest.approx(
+        summary["all"]["greedy_planner"]["discovery"]["mean"], abs=1e-4)
+    assert out["crash_rate"]["agent"] == pytest.approx(1 / 12, abs=1e-4)
+    assert out["discovery"]["lawnmower"] == pytest.approx(
         summary["all"]["lawnmower"]["discovery"]["mean"], abs=1e-4)
     # Paired: the shared tile noise cancels, so the gain's interval is far narrower than the
     # unpaired intervals of the absolute scores.
-    assert out["gain"]["agent_vs_lawnmower"]["discovery_ci95"] < 0.5 * summary["all"]["agent"][
-        "discovery"]["ci95"]
+    assert out["discovery"]["gain_ci95"] < 0.5 * summary["all"]["agent"]["discovery"]["ci95"]
+
+
+def test_headline_keys_fit_the_first_screen_of_dvc_exp_show() -> None:
+    """At 120 columns the pager's first screen holds the discovery of the agent and the
+    Lawnmower and the gain with its interval: ``dvc exp show`` gives each column its key's
+    width plus 2 of padding, after ``Experiment`` (an experiment row is about 24 characters
+    wide: ``├── 1a2b3c4 [bushy-pail]``) and ``Created`` (``Dec 21, 2026``)."""
+    episodes = _episodes({"agent": 0.8, "lawnmower": 0.6, "greedy_planner": 0.75})
+    out = headline(summarize(episodes), episodes, 0.95)
+    first = [f"discovery.{key}" for key in ("agent", "lawnmower", "gain", "gain_ci95")]
+    assert [f"discovery.{key}" for key in out["discovery"]][:4] == first
+    assert 24 + 2 + len("Dec 21, 2026") + 2 + sum(len(key) + 2 for key in first) <= 120
 
 
 def test_headline_without_baselines_and_with_nan() -> None:
     episodes = _episodes({"agent": 0.8, "lawnmower": 0.6})
     episodes["coverage"] = np.nan  # no samples: null in JSON, not NaN
     out = headline(summarize(episodes), episodes, 0.9)
-    assert list(out) == ["gain", "agent", "lawnmower"]
-    assert list(out["gain"]) == ["agent_vs_lawnmower"]
-    assert out["agent"]["coverage"] is None and out["gain"]["agent_vs_lawnmower"][
-        "coverage"] is None
+    assert list(out) == ["discovery", "coverage", "crash_rate"]
+    assert list(out["discovery"]) == ["agent", "lawnmower", "gain", "gain_ci95"]
+    assert out["coverage"]["agent"] is None and out["coverage"]["gain"] is None
     json.dumps(out, allow_nan=False)
 
 

@@ -112,8 +112,8 @@ def test_stages_end_to_end(repo: Path, monkeypatch: pytest.MonkeyPatch,
     assert {"cross_tile_discovery", "adaptation", "shield_rate"} <= set(episodes.columns)
     assert set(saved["all"]) == {"agent", "lawnmower", "prior_lawnmower", "greedy_planner"}
     headline = json.loads((repo / paths.HEADLINE).read_text())
-    assert list(headline) == ["gain", "agent", "lawnmower", "best_baseline"]
-    assert headline["agent"]["coverage"] == round(saved["all"]["agent"]["coverage"]["mean"], 4)
+    assert list(headline) == ["discovery", "coverage", "crash_rate", "best_baseline"]
+    assert headline["coverage"]["agent"] == round(saved["all"]["agent"]["coverage"]["mean"], 4)
     paired = json.loads((repo / "reports" / "eval" / "paired.json").read_text())
     assert set(paired["all"]) == {"agent", "prior_lawnmower", "greedy_planner"}
     assert paired["all"]["agent"]["coverage"]["n"] == 2 * 2
