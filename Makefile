@@ -14,7 +14,9 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+# Vega for `dvc plots show` offline comes first; without npm the plots page loads it from DVC's CDN.
 repro: $(STAMP)
+	-$(MAKE) --no-print-directory vega
 	PATH="$(abspath $(BIN)):$$PATH" $(BIN)/dvc repro
 
 lint: $(STAMP)
