@@ -142,6 +142,7 @@ stages:
       - floodrl/experiment/augment.py
       - floodrl/experiment/callbacks.py
       - floodrl/experiment/expert_iteration.py
+      - floodrl/experiment/fleet_ppo.py
       - floodrl/experiment/group_relative.py
       - floodrl/experiment/imitation.py
       - floodrl/experiment/methods.py

@@ -28,6 +28,7 @@ stages:
       - floodrl/experiment/hpo_space.py
       - floodrl/experiment/hpo_study.py
       - floodrl/experiment/expert_iteration.py
+      - floodrl/experiment/fleet_ppo.py
       - floodrl/experiment/group_relative.py
       - floodrl/experiment/imitation.py
       - floodrl/experiment/methods.py

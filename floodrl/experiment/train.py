@@ -1,6 +1,7 @@
 """PPO training of the fleet policy (paper section 4), resumable and validated.
 
-:func:`train_agent` trains SB3's PPO on :class:`floodrl.sim.vec_env.BatchedFleetVecEnv` over the
+:func:`train_agent` trains SB3's PPO (as :class:`~floodrl.experiment.fleet_ppo.FleetPPO`, which
+resamples the crops once per decision) on :class:`floodrl.sim.vec_env.BatchedFleetVecEnv` over the
 training tiles (a tile drawn per episode, ``spawn.train`` spawns). Every
 ``train.eval_every_steps`` decisions the current policy flies the validation tiles with the test
 spawn (``spawn.test``) and ``train.eval_seeds`` seeds per tile; the best validation so far (most
@@ -63,6 +64,7 @@ from floodrl.experiment.callbacks import (
     new_state,
 )
 from floodrl.experiment.expert_iteration import best_of_k
+from floodrl.experiment.fleet_ppo import FleetPPO
 from floodrl.experiment.group_relative import fly_groups, group_relative_update
 from floodrl.experiment.imitation import clone_behaviour, collect_demonstrations
 from floodrl.experiment.methods import imitation_teacher, lawnmower_factory
@@ -288,7 +290,7 @@ def train_agent(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params: 
     if params.ppo.normalize_reward:  # its statistics, on resume, from the run state
         venv = VecNormalize(venv, norm_obs=False, norm_reward=True, gamma=params.ppo.gamma)
     if state is not None:
-        model = PPO.load(checkpoint_dir / MODEL_FILE, env=venv, device=device)
+        model = FleetPPO.load(checkpoint_dir / MODEL_FILE, env=venv, device=device)
         resumed_from = int(model.num_timesteps)
         state["wall_s_before"] = float(state.get("wall_s", 0.0))
     else:
@@ -296,8 +298,8 @@ def train_agent(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params: 
         hp.pop("normalize_reward")
         if hp.pop("lr_schedule") == "linear":
             hp["learning_rate"] = LinearSchedule(params.ppo.learning_rate)
-        model = PPO(FleetPolicy, venv, seed=cfg.seed, device=device, verbose=0,
-                    policy_kwargs=policy_kwargs(params.policy.arch), **hp)
+        model = FleetPPO(FleetPolicy, venv, seed=cfg.seed, device=device, verbose=0,
+                         policy_kwargs=policy_kwargs(params.policy.arch), **hp)
         resumed_from = 0
         state = new_state(fp, cfg.eval_every_steps, cfg.checkpoint_every_steps)
         if cfg.imitation != "none":

@@ -173,11 +173,20 @@ class LateFusionExtractor(BaseFeaturesExtractor):
         self.context_cnn: nn.Module | None = None
         context_dim = 0
         if with_context:
-            self.context_cnn = nn.Sequential(
+            strided: list[nn.Module] = [
                 nn.Conv2d(CONTEXT_CHANNELS, 16, kernel_size=5, stride=2, padding=2), nn.ReLU(),
                 nn.Conv2d(16, 32, kernel_size=3, stride=2, padding=1), nn.ReLU(),
-                nn.Conv2d(32, 32, kernel_size=3, stride=2, padding=1), nn.ReLU(),
-                nn.AdaptiveAvgPool2d(4), nn.Flatten(),
+                nn.Conv2d(32, 32, kernel_size=3, stride=2, padding=1), nn.ReLU()]
+            # Each stride-2 layer halves the map (rounding up): a 32 px input is 4 × 4 already,
+            # where average pooling to 4 × 4 divides every value by 1, so it is left out (the
+            # same values and gradients without its passes; the layer has no weights, so the
+            # saved state is the same either way).
+            side = spec.input_px
+            for _ in range(3):
+                side = (side + 1) // 2
+            pool: nn.Module = nn.Identity() if side == 4 else nn.AdaptiveAvgPool2d(4)
+            self.context_cnn = nn.Sequential(
+                *strided, pool, nn.Flatten(),
                 nn.Linear(32 * 4 * 4, spec.context_embed), nn.ReLU())
             context_dim = spec.context_embed
         self.kinematics, kin_dim = _mlp(spec.kin_hidden, VECTOR_PER_DRONE)
@@ -200,6 +209,22 @@ class LateFusionExtractor(BaseFeaturesExtractor):
         # faster than converting to float first.
         return F.interpolate(image, size=(size, size), mode="bilinear", antialias=True,
                              align_corners=False)
+
+    def input_space(self) -> gym.spaces.Dict:
+        """The observation space of what the network reads: the observation's, with the image
+        at the network's input size, ``(C·N, input_px, input_px)`` uint8 (the space of
+        :meth:`resample_observation`'s output)."""
+        image, vector = _check_space(self._observation_space)
+        size = self.spec.input_px
+        return gym.spaces.Dict({
+            "image": gym.spaces.Box(0, 255, (int(image.shape[0]), size, size), np.uint8),
+            "vector": vector})
+
+    def resample_observation(self, observations: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
+        """A batch of observations with the image :meth:`resample`-d to the network's input
+        size: the very input :meth:`forward` computes from ``observations``, so the result
+        gives the same features (the vector is passed through)."""
+        return {**observations, "image": self.resample(observations["image"])}
 
     def encode_drones(self, observations: dict[str, th.Tensor]) -> th.Tensor:
         """Per-drone embeddings before fusion.

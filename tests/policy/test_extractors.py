@@ -214,3 +214,53 @@ def test_image_channels_must_fit_the_drones() -> None:
     })
     with pytest.raises(ValueError, match="15 channels for 3 drones"):
         LateFusionExtractor(space, "fast")
+
+
+def _context_space(crop: int = 96) -> gym.spaces.Dict:
+    return gym.spaces.Dict({
+        "image": gym.spaces.Box(0, 255, (7 * 3, crop, crop), np.uint8),
+        "vector": gym.spaces.Box(-1.0, 1.0, (4 * 3,), np.float32),
+    })
+
+
+def test_the_context_pool_is_left_out_only_where_it_is_the_identity() -> None:
+    fast = LateFusionExtractor(_context_space(), "fast")  # 32 px: 32 -> 16 -> 8 -> 4
+    paper = LateFusionExtractor(_context_space(), "paper")  # 96 px: 12 x 12, pooled to 4 x 4
+    assert fast.context_cnn is not None and paper.context_cnn is not None
+    assert isinstance(fast.context_cnn[6], th.nn.Identity)
+    assert isinstance(paper.context_cnn[6], th.nn.AdaptiveAvgPool2d)
+    # The same weights as with the pool (it has none): saved agents load either way.
+    assert fast.state_dict().keys() == {
+        *LateFusionExtractor(_context_space(), "fast").state_dict().keys()}
+    gen = th.Generator().manual_seed(3)
+    batch = {"image": th.randint(0, 256, (4, 21, 96, 96), dtype=th.uint8, generator=gen),
+             "vector": th.rand(4, 12, generator=gen)}
+    out = fast(batch)
+    out.square().sum().backward()
+    grads = [p.grad.clone() for p in fast.parameters() if p.grad is not None]
+    fast.zero_grad()
+    fast.context_cnn[6] = th.nn.AdaptiveAvgPool2d(4)
+    pooled = fast(batch)
+    pooled.square().sum().backward()
+    assert th.equal(out, pooled)  # bit for bit, forward and backward
+    assert all(th.equal(g, p.grad) for g, p in zip(grads, fast.parameters(), strict=True))
+
+
+@pytest.mark.parametrize("arch", ["fast", "paper"])
+def test_the_resampled_observation_gives_the_same_features(arch: str) -> None:
+    extractor = LateFusionExtractor(_context_space(), arch)
+    size = extractor.spec.input_px
+    assert extractor.input_space()["image"].shape == (21, size, size)
+    assert extractor.input_space()["image"].dtype == np.uint8
+    assert extractor.input_space()["vector"] == _context_space()["vector"]
+    gen = th.Generator().manual_seed(4)
+    batch = {"image": th.randint(0, 256, (5, 21, 96, 96), dtype=th.uint8, generator=gen),
+             "vector": th.rand(5, 12, generator=gen)}
+    small = extractor.resample_observation(batch)
+    assert small["image"].shape == (5, 21, size, size) and small["vector"] is batch["vector"]
+    assert small["image"].dtype == th.uint8
+    with th.no_grad():
+        assert th.equal(extractor(small), extractor(batch))
+        # A batch resampled row by row is the batch resampled at once (every channel alone).
+        rows = th.cat([extractor.resample(batch["image"][i:i + 1]) for i in range(5)])
+    assert th.equal(rows, small["image"])
