@@ -92,15 +92,13 @@ from typing import Any  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch as th  # noqa: E402
-from gymnasium import spaces  # noqa: E402
 from numba import njit  # noqa: E402
 from stable_baselines3 import PPO  # noqa: E402
 from stable_baselines3.common.buffers import RolloutBuffer  # noqa: E402
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList  # noqa: E402
+from stable_baselines3.common.callbacks import CallbackList  # noqa: E402
 from stable_baselines3.common.logger import Logger  # noqa: E402
 from stable_baselines3.common.utils import obs_as_tensor  # noqa: E402
-from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize  # noqa: E402
-from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn  # noqa: E402
+from stable_baselines3.common.vec_env import VecEnv, VecNormalize  # noqa: E402
 
 from floodrl.config import Params, apply_profile, as_dict, load_params, replace  # noqa: E402
 from floodrl.experiment.callbacks import (  # noqa: E402
@@ -109,6 +107,7 @@ from floodrl.experiment.callbacks import (  # noqa: E402
     EpisodeMetricsCallback,
     ProgressCallback,
 )
+from floodrl.experiment.fleet_ppo import FleetPPO  # noqa: E402
 from floodrl.experiment.prior_channels import attach_prior, fit_prior, uses_context  # noqa: E402
 from floodrl.experiment.tracking import MlflowWriter  # noqa: E402
 from floodrl.experiment.train import (  # noqa: E402
@@ -117,7 +116,7 @@ from floodrl.experiment.train import (  # noqa: E402
     set_torch_threads,
     training_tile_list,
 )
-from floodrl.policy import FleetPolicy, LateFusionExtractor, policy_kwargs  # noqa: E402
+from floodrl.policy import FleetPolicy, policy_kwargs  # noqa: E402
 from floodrl.sim import kernels  # noqa: E402
 from floodrl.sim.fixtures import make_tile  # noqa: E402
 from floodrl.sim.vec_env import BatchedFleetVecEnv  # noqa: E402
@@ -127,16 +126,21 @@ ROOT = Path(__file__).resolve().parents[1]
 PHASES = ("sim", "infer", "update", "other")
 PHASE_NAMES = {"sim": "simulator", "infer": "policy inference", "update": "gradient update",
                "other": "other"}
-CANDIDATES = ("inference_mode", "batched_bootstrap", "resample_in_env", "sim_threads",
-              "channels_last", "pool_identity", "threads_1", "threads_split", "torch_compile",
-              "no_callbacks", "batch_512", "batch_1024", "epochs_2", "crop_32", "combined")
+CANDIDATES = ("old_default", "batched_bootstrap", "sim_threads", "channels_last", "threads_1",
+              "threads_split", "torch_compile", "no_callbacks", "batch_512", "batch_1024",
+              "epochs_2", "crop_32", "combined")
 # Candidates that change what is learned (a PPO hyperparameter, the observation), not only how
 # fast: crop_32 renders the crops at the network's 32 px input (nearest sampling, no antialiasing)
 # instead of 96 px resampled by the network.
 CHANGES_ALGORITHM = {"batch_512": "changes PPO", "batch_1024": "changes PPO",
                      "epochs_2": "changes PPO", "crop_32": "changes the observation"}
-COMBINED = ("inference_mode", "batched_bootstrap", "resample_in_env", "sim_threads",
-            "channels_last", "pool_identity")
+# The same arithmetic in another order: other rounding (values ~1e-7 apart), so not the default's
+# rollouts bit for bit once a sampled action flips (check_candidates measures it).
+OTHER_ROUNDING = {"batched_bootstrap": "other rounding", "channels_last": "other rounding"}
+# The candidates that keep the computation (up to rounding), together; the ones that keep it bit
+# for bit (resample once per decision, inference_mode, the identity pool left out) are the
+# default now (FleetPPO), and old_default is the loop before them (SB3's PPO, pool computed).
+COMBINED = ("batched_bootstrap", "sim_threads", "channels_last")
 
 
 # ---- timing ---------------------------------------------------------------------------------
@@ -192,109 +196,32 @@ def with_prior(params: Params, train: Sequence[Tile], others: Sequence[Sequence[
     return attach_prior(train, prior), [attach_prior(o, prior) for o in others], fit_s
 
 
-# ---- candidate speed-ups (prototypes) ----------------------------------------------------------
-class ResampledObs(VecEnvWrapper):
-    """The image resampled to the network's input size once per decision, before the rollout
-    buffer: the very values :meth:`LateFusionExtractor.resample` computes in every forward pass
-    (channel by channel, antialiased), so the policy sees the same input, the buffer holds a
-    ninth of the bytes and the update no longer resamples every minibatch of every epoch."""
+# ---- candidate speed-ups (prototypes) and the old default ------------------------------------
+class BatchedBootstrapPPO(FleetPPO):
+    """FleetPPO bootstrapping the truncated episodes' values in one batched call instead of one
+    forward pass per finished env (the same arithmetic; another batch size rounds otherwise)."""
 
-    def __init__(self, venv: VecEnv, extractor: LateFusionExtractor, timers: Timers) -> None:
-        image = venv.observation_space["image"]  # type: ignore[index]
-        size = extractor.spec.input_px
-        space = spaces.Dict({
-            "image": spaces.Box(0, 255, (image.shape[0], size, size), np.uint8),
-            "vector": venv.observation_space["vector"],  # type: ignore[index]
-        })
-        super().__init__(venv, observation_space=space)
-        self.resample = timers.wrap(self._resample, "infer")
-        self.extractor = extractor
-
-    def _resample(self, image: np.ndarray) -> np.ndarray:
+    def bootstrap_truncated(self, rewards: np.ndarray, dones: np.ndarray,
+                            infos: list[dict[str, Any]]) -> None:
+        """One value call for every truncated episode of the step."""
+        boot = [i for i, done in enumerate(dones)
+                if done and infos[i].get("terminal_observation") is not None
+                and infos[i].get("TimeLimit.truncated", False)]
+        if not boot:
+            return
+        terminal = {key: np.stack([infos[i]["terminal_observation"][key] for i in boot])
+                    for key in infos[boot[0]]["terminal_observation"]}
         with th.inference_mode():
-            return self.extractor.resample(th.as_tensor(image)).numpy()
-
-    def reset(self) -> Any:
-        """Reset and resample."""
-        obs = self.venv.reset()
-        return {"image": self.resample(obs["image"]), "vector": obs["vector"]}
-
-    def step_wait(self) -> VecEnvStepReturn:
-        """Step and resample (terminal observations too)."""
-        obs, rewards, dones, infos = self.venv.step_wait()
-        obs = {"image": self.resample(obs["image"]), "vector": obs["vector"]}
-        for info in infos:
-            terminal = info.get("terminal_observation")
-            if terminal is not None:
-                info["terminal_observation"] = {
-                    "image": self.resample(terminal["image"][None])[0],
-                    "vector": terminal["vector"]}
-        return obs, rewards, dones, infos
-
-
-class FastRolloutPPO(PPO):
-    """PPO whose ``collect_rollouts`` (SB3 2.9's, for ``Dict`` observations and discrete
-    actions) can run under ``torch.inference_mode`` and bootstrap the truncated episodes' values
-    in one batched call instead of one forward pass per finished env."""
-
-    inference_mode = False
-    batched_bootstrap = False
-
-    def collect_rollouts(self, env: VecEnv, callback: BaseCallback,  # type: ignore[override]
-                         rollout_buffer: RolloutBuffer, n_rollout_steps: int) -> bool:
-        """SB3's loop with the two options (same results)."""
-        assert self._last_obs is not None
-        grad_off = th.inference_mode if self.inference_mode else th.no_grad
-        self.policy.set_training_mode(False)
-        n_steps = 0
-        rollout_buffer.reset()
-        callback.on_rollout_start()
-        while n_steps < n_rollout_steps:
-            with grad_off():
-                obs_tensor = obs_as_tensor(self._last_obs, self.device)  # type: ignore[arg-type]
-                actions, values, log_probs = self.policy(obs_tensor)
-            actions_np = actions.cpu().numpy()
-            new_obs, rewards, dones, infos = env.step(actions_np)
-            self.num_timesteps += env.num_envs
-            callback.update_locals(locals())
-            if not callback.on_step():
-                return False
-            self._update_info_buffer(infos, dones)
-            n_steps += 1
-            boot = [i for i, done in enumerate(dones)
-                    if done and infos[i].get("terminal_observation") is not None
-                    and infos[i].get("TimeLimit.truncated", False)]
-            if boot and self.batched_bootstrap:
-                terminal = {key: np.stack([infos[i]["terminal_observation"][key] for i in boot])
-                            for key in infos[boot[0]]["terminal_observation"]}
-                with grad_off():
-                    terminal_values = self.policy.predict_values(
-                        obs_as_tensor(terminal, self.device))[:, 0]  # type: ignore[arg-type]
-                rewards[boot] += self.gamma * terminal_values.cpu().numpy()
-            else:
-                for i in boot:
-                    terminal_obs = self.policy.obs_to_tensor(infos[i]["terminal_observation"])[0]
-                    with grad_off():
-                        value = self.policy.predict_values(terminal_obs)[0]  # type: ignore[arg-type]
-                    rewards[i] += self.gamma * float(value)
-            rollout_buffer.add(self._last_obs, actions_np, rewards,  # type: ignore[arg-type]
-                               self._last_episode_starts, values, log_probs)  # type: ignore[arg-type]
-            self._last_obs = new_obs  # type: ignore[assignment]
-            self._last_episode_starts = dones
-        with grad_off():
             values = self.policy.predict_values(
-                obs_as_tensor(new_obs, self.device))  # type: ignore[arg-type]
-        rollout_buffer.compute_returns_and_advantage(last_values=values, dones=dones)
-        callback.update_locals(locals())
-        callback.on_rollout_end()
-        return True
+                obs_as_tensor(terminal, self.device))[:, 0]  # type: ignore[arg-type]
+        rewards[boot] += self.gamma * values.cpu().numpy()
 
 
 class ThreadedSim:
     """``kernels.step_render_batch`` compiled again with ``nogil=True`` and run on halves of the
-    envs in two threads (the kernel steps and renders env by env, so halves are independent):
-    the simulator then uses both cores instead of one. Installed in :mod:`floodrl.sim.kernels`
-    for the candidate's run only."""
+    envs in two threads (the kernel steps and renders env by env, each env in its own rows of
+    the fleet arrays, so halves are independent): the simulator then uses both cores instead of
+    one. Installed in :mod:`floodrl.sim.kernels` for the candidate's run only."""
 
     def __init__(self, n_threads: int = 2) -> None:
         self.n_threads = n_threads
@@ -302,19 +229,16 @@ class ThreadedSim:
         self.pool = ThreadPoolExecutor(n_threads)
         self.original = kernels.step_render_batch
 
-    def __call__(self, poses: np.ndarray, actions: np.ndarray, cov: np.ndarray,
-                 env_tile: np.ndarray, targets: np.ndarray, t_phys: np.ndarray,
-                 traj: np.ndarray, sep_stats: np.ndarray, gains: np.ndarray, crash: np.ndarray,
-                 *rest: Any) -> None:
-        """The kernel's arguments; per-env arrays (leading env axis) are split."""
-        scalars, (layers, layer_step_m, cov_step_m, out, context, context_step_m) = \
-            rest[:8], rest[8:]
-        cuts = np.linspace(0, poses.shape[0], self.n_threads + 1).astype(int)
-        jobs = [self.pool.submit(self.kernel, poses[a:b], actions[a:b], cov[a:b], env_tile[a:b],
-                                 targets, t_phys[a:b], traj[a:b], sep_stats[a:b], gains[a:b],
-                                 crash[a:b], *scalars, layers, layer_step_m, cov_step_m,
-                                 out[a:b], context, context_step_m)
-                for a, b in zip(cuts[:-1], cuts[1:], strict=True) if b > a]
+    def __call__(self, fa: kernels.FleetArrays, actions: np.ndarray, physics: Any, res: float,
+                 crops: kernels.CropSpec, out: np.ndarray) -> None:
+        """The kernel's arguments; the per-env arrays (all but ``targets``) are split."""
+        cuts = np.linspace(0, fa.poses.shape[0], self.n_threads + 1).astype(int)
+        jobs = [self.pool.submit(
+            self.kernel,
+            fa._replace(**{name: getattr(fa, name)[a:b] for name in fa._fields
+                           if name != "targets"}),
+            actions[a:b], physics, res, crops, out[a:b])
+            for a, b in zip(cuts[:-1], cuts[1:], strict=True) if b > a]
         for job in jobs:
             job.result()
 
@@ -327,27 +251,15 @@ class ThreadedSim:
         kernels.step_render_batch = self.original
 
 
-def skip_identity_pool(extractor: Any) -> None:
-    """Replace the context CNN's ``AdaptiveAvgPool2d(4)`` by ``Identity`` where its input map is
-    already 4 x 4 (32 px input: 32 -> 16 -> 8 -> 4): the same values, without the pooling's
-    forward and backward (4-5 ms each per minibatch of 256 here)."""
+def restore_pool(extractor: Any) -> None:
+    """Put back the context CNN's ``AdaptiveAvgPool2d(4)`` that the extractor leaves out where
+    its input map is already 4 x 4 (the old default computed it: the same values)."""
     cnn = getattr(extractor, "context_cnn", None)
     if cnn is None:
         return
     for i, layer in enumerate(cnn):
-        if isinstance(layer, th.nn.AdaptiveAvgPool2d):
-            size = extractor.spec.input_px
-            with th.no_grad():
-                probe = cnn[:i](th.zeros(1, layer_input_channels(cnn), size, size))
-            if tuple(probe.shape[-2:]) == (4, 4) and layer.output_size in (4, (4, 4)):
-                cnn[i] = th.nn.Identity()
-
-
-def layer_input_channels(cnn: th.nn.Sequential) -> int:
-    """Input channels of a Sequential's first convolution."""
-    first = cnn[0]
-    assert isinstance(first, th.nn.Conv2d)
-    return int(first.in_channels)
+        if isinstance(layer, th.nn.Identity):
+            cnn[i] = th.nn.AdaptiveAvgPool2d(4)
 
 
 # ---- the loop ---------------------------------------------------------------------------------
@@ -428,10 +340,6 @@ def build(name: str, params: Params, tiles: Sequence[Tile], reference: bool = Fa
     assert isinstance(raw, BatchedFleetVecEnv)
     raw.step_wait = timers.wrap(raw.step_wait, "sim")  # type: ignore[method-assign]
     venv: VecEnv = raw
-    if "resample_in_env" in options and not reference:
-        spec = policy_kwargs(params.policy.arch)["features_extractor_kwargs"]["arch"]
-        extractor = LateFusionExtractor(raw.observation_space, spec)  # type: ignore[arg-type]
-        venv = ResampledObs(venv, extractor, timers)
     if params.ppo.normalize_reward:
         venv = VecNormalize(venv, norm_obs=False, norm_reward=True, gamma=params.ppo.gamma)
     hp = as_dict(params.ppo)
@@ -445,19 +353,20 @@ def build(name: str, params: Params, tiles: Sequence[Tile], reference: bool = Fa
         if option.startswith("epochs_"):
             hp["n_epochs"] = int(option.split("_")[1])
     device = select_device(cfg.device)
-    cls = FastRolloutPPO if {"inference_mode", "batched_bootstrap"} & set(options) else PPO
+    cls: type[PPO] = FleetPPO
+    if reference or "old_default" in options:
+        cls = PPO
+    elif "batched_bootstrap" in options:
+        cls = BatchedBootstrapPPO
     if reference:
         model = cls("MultiInputPolicy", venv, seed=cfg.seed, device=device, verbose=0, **hp)
     else:
         model = cls(FleetPolicy, venv, seed=cfg.seed, device=device, verbose=0,
                     policy_kwargs=policy_kwargs(params.policy.arch), **hp)
-    if isinstance(model, FastRolloutPPO):
-        model.inference_mode = "inference_mode" in options
-        model.batched_bootstrap = "batched_bootstrap" in options
+    if "old_default" in options:
+        restore_pool(model.policy.features_extractor)
     if "channels_last" in options:
         model.policy.to(memory_format=th.channels_last)  # type: ignore[call-overload]
-    if "pool_identity" in options:
-        skip_identity_pool(model.policy.features_extractor)
     if "torch_compile" in options:
         model.policy.features_extractor.compile(dynamic=True)
     model.set_logger(Logger(None, [MlflowWriter()]))
@@ -465,6 +374,8 @@ def build(name: str, params: Params, tiles: Sequence[Tile], reference: bool = Fa
     policy.forward = timers.wrap(policy.forward, "infer")  # type: ignore[method-assign]
     policy.predict_values = timers.wrap(policy.predict_values, "infer")  # type: ignore[method-assign]
     model.train = timers.wrap(model.train, "update")  # type: ignore[method-assign]
+    if isinstance(model, FleetPPO):  # the resample, once per decision, before forward
+        model.policy_input = timers.wrap(model.policy_input, "infer")  # type: ignore[method-assign]
     setup = Setup(name, model, timers, params, use_callbacks="no_callbacks" not in options)
     threads = th.get_num_threads()
     if "threads_split" in options:
@@ -524,8 +435,9 @@ def report(setup: Setup, base: Setup | None = None) -> None:
 
 
 def check_candidates(params: Params, tiles: Sequence[Tile]) -> None:
-    """The rollout prototypes compute what the default loop computes: one rollout of each from
-    the same seeds, compared on actions, values and returns (no update)."""
+    """The default loop computes what the old one (SB3's PPO) computes, and the candidates
+    that keep the computation how close they come: one rollout of each from the same seeds,
+    compared on actions, values, log-probabilities and returns (no update)."""
     def rollout(options: Sequence[str]) -> RolloutBuffer:
         setup = build("check", params, tiles, options=options)
         model = setup.model
@@ -536,13 +448,14 @@ def check_candidates(params: Params, tiles: Sequence[Tile]) -> None:
         return model.rollout_buffer
 
     base = rollout(())
-    for options in (("inference_mode", "batched_bootstrap"), ("resample_in_env",)):
+    for options in (("old_default",), ("batched_bootstrap",), ("channels_last",)):
         other = rollout(options)
         same = bool(np.array_equal(base.actions, other.actions))
-        dv = float(np.abs(base.values - other.values).max())
-        dr = float(np.abs(base.returns - other.returns).max())
+        diffs = {k: float(np.abs(getattr(base, k) - getattr(other, k)).max())
+                 for k in ("values", "log_probs", "returns")}
         print(f"check: {'+'.join(options)}: actions equal to the default's {same}, "
-              f"max |value diff| {dv:.2g}, max |return diff| {dr:.2g}")
+              f"max |value diff| {diffs['values']:.2g}, max |return diff| "
+              f"{diffs['returns']:.2g}, bit for bit {same and not any(diffs.values())}")
 
 
 def throughput(args: argparse.Namespace) -> None:
@@ -573,16 +486,23 @@ def throughput(args: argparse.Namespace) -> None:
     if args.check:
         # Whole episodes (56-57 decisions) end in a rollout of 64 steps: the bootstrap runs.
         check_candidates(replace(params, ppo=replace(params.ppo, n_steps=64)), tiles)
-    default = build("default (FleetPolicy, fast)", params, tiles)
+    default = build("default (FleetPPO, FleetPolicy)", params, tiles)
     profiler = cProfile.Profile() if args.profile else None
     setups = [default]
+    reference = old = None
     if not args.no_reference:
-        setups.append(build("reference (SB3 MultiInputPolicy)", params, tiles, reference=True))
+        reference = build("reference (SB3 MultiInputPolicy)", params, tiles, reference=True)
+        setups.append(reference)
+    if not args.no_old:
+        old = build("old default (SB3 PPO, FleetPolicy)", params, tiles,
+                    options=("old_default",))
+        setups.append(old)
     interleave(setups, args.rounds, None if profiler is None else (default, profiler))
     for setup in setups:
         report(setup)
-    if len(setups) > 1:
-        print(f"default / reference: x{default.rate / setups[1].rate:.2f}")
+    for label, other in (("reference", reference), ("old default", old)):
+        if other is not None:
+            print(f"default / {label}: x{default.rate / other.rate:.2f}")
     print(f"peak RSS GB: {peak_rss_gb():.2f}")
     if profiler is not None:
         out = io.StringIO()
@@ -595,7 +515,8 @@ def throughput(args: argparse.Namespace) -> None:
     for name in names:
         options = tuple(o for part in name.split("+")
                         for o in (COMBINED if part == "combined" else (part,)))
-        changes = sorted({CHANGES_ALGORITHM[o] for o in options if o in CHANGES_ALGORITHM})
+        changes = sorted({{**CHANGES_ALGORITHM, **OTHER_ROUNDING}[o] for o in options
+                          if o in CHANGES_ALGORITHM or o in OTHER_ROUNDING})
         label = f"{name} ({', '.join(changes)})" if changes else name
         changed = params
         if "crop_32" in options:
@@ -613,10 +534,12 @@ def throughput(args: argparse.Namespace) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=4,
-                        help="timed rollouts (1,024 decisions each) of the default loop and of "
-                             "the reference, interleaved")
+                        help="timed rollouts (1,024 decisions each) of the default loop, the "
+                             "reference and the old default, interleaved")
     parser.add_argument("--no-reference", action="store_true",
                         help="skip the MultiInputPolicy reference")
+    parser.add_argument("--no-old", action="store_true",
+                        help="skip the old default loop (SB3's PPO) beside the default")
     parser.add_argument("--candidates", default="",
                         help=f"comma-separated speed-ups to measure ({', '.join(CANDIDATES)}; "
                              "several applied together joined by +) or all")
@@ -628,7 +551,8 @@ def main() -> None:
     parser.add_argument("--damaged-share", type=float, default=0.5,
                         help="share of training tiles with damage (villages; the rest empty)")
     parser.add_argument("--check", action="store_true",
-                        help="check that the rollout prototypes give the default's rollouts")
+                        help="check that the default gives the old default's rollouts, and "
+                             "how close the candidates come")
     parser.add_argument("--profile", action="store_true",
                         help="cProfile the default loop's timed run")
     parser.add_argument("--profile-rows", type=int, default=25)

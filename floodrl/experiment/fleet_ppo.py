@@ -31,6 +31,8 @@ sampled action, in the rollouts that follow.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import torch as th
 from gymnasium import spaces
@@ -135,18 +137,7 @@ class FleetPPO(PPO):
             n_steps += 1
             if isinstance(self.action_space, spaces.Discrete):
                 actions = actions.reshape(-1, 1)
-            # Truncated episodes bootstrap with the value of their last observation, one call
-            # per env as SB3 does (a batched call gives other rounding; the extractor resamples
-            # the full-size terminal observation itself).
-            for idx, done in enumerate(dones):
-                if (done and infos[idx].get("terminal_observation") is not None
-                        and infos[idx].get("TimeLimit.truncated", False)):
-                    terminal_obs = self.policy.obs_to_tensor(
-                        infos[idx]["terminal_observation"])[0]
-                    with th.inference_mode():
-                        terminal_value = self.policy.predict_values(
-                            terminal_obs)[0]  # type: ignore[arg-type]
-                    rewards[idx] += self.gamma * terminal_value
+            self.bootstrap_truncated(rewards, dones, infos)
             stored = {key: value.cpu().numpy() for key, value in obs_tensor.items()}
             rollout_buffer.add(stored, actions, rewards,  # type: ignore[arg-type]
                                self._last_episode_starts, values,  # type: ignore[arg-type]
@@ -160,3 +151,25 @@ class FleetPPO(PPO):
         callback.update_locals(locals())
         callback.on_rollout_end()
         return True
+
+    def bootstrap_truncated(self, rewards: np.ndarray, dones: np.ndarray,
+                            infos: list[dict[str, Any]]) -> None:
+        """Add ``gamma ×`` the value of the last observation to the reward of every episode cut
+        by the time limit (SB3's bootstrap, GitHub issue #633), in place.
+
+        One value call per env, as SB3 makes them: one batched call gives other rounding. The
+        extractor resamples the full-size terminal observation itself.
+
+        Args:
+            rewards: ``(E,)`` float32 rewards of this step, updated in place.
+            dones: ``(E,)`` episode ends of this step.
+            infos: The step's infos (``terminal_observation``, ``TimeLimit.truncated``).
+        """
+        for idx, done in enumerate(dones):
+            if (done and infos[idx].get("terminal_observation") is not None
+                    and infos[idx].get("TimeLimit.truncated", False)):
+                terminal_obs = self.policy.obs_to_tensor(infos[idx]["terminal_observation"])[0]
+                with th.inference_mode():
+                    terminal_value = self.policy.predict_values(
+                        terminal_obs)[0]  # type: ignore[arg-type]
+                rewards[idx] += self.gamma * terminal_value

@@ -118,8 +118,10 @@ class LoadedAgent:
     def predict(self, observation: dict[str, NDArray[Any]], state: Any = None,
                 episode_start: NDArray[np.bool_] | None = None,
                 deterministic: bool = False) -> tuple[NDArray[Any], Any]:
-        """Actions ``(B, N)`` for a batch of observations, exactly as ``PPO.predict``."""
-        return self.policy.predict(observation, state, episode_start, deterministic)
+        """Actions ``(B, N)`` for a batch of observations, exactly as ``PPO.predict`` (under
+        ``torch.inference_mode``: the arithmetic of SB3's ``no_grad``, less bookkeeping)."""
+        with th.inference_mode():
+            return self.policy.predict(observation, state, episode_start, deterministic)
 
 
 def _first_line(error: BaseException) -> str:

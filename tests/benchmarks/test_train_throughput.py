@@ -14,7 +14,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.mark.slow
-def test_train_throughput_runs_and_prototypes_match_the_default() -> None:
+def test_train_throughput_runs_and_the_default_matches_the_old_loop() -> None:
     proc = subprocess.run(
         [sys.executable, str(ROOT / "benchmarks" / "train_throughput.py"), "--rounds", "1",
          "--n-steps", "8", "--tiles", "2", "--no-reference", "--check"],
@@ -24,5 +24,7 @@ def test_train_throughput_runs_and_prototypes_match_the_default() -> None:
     lines = proc.stdout.strip().splitlines()
     assert re.fullmatch(r"train decisions/s: \d+", lines[-1])
     checks = [line for line in lines if line.startswith("check:")]
-    assert len(checks) == 2
-    assert all("actions equal to the default's True" in line for line in checks)
+    assert len(checks) == 3
+    old = next(line for line in checks if line.startswith("check: old_default:"))
+    assert "bit for bit True" in old
+    assert any(line.startswith("default / old default: x") for line in lines)
