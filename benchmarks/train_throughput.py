@@ -7,15 +7,20 @@ Definitions:
 * Rates are **wall-clock** decisions per second of ``PPO.learn`` (rollouts and updates), over
   whole rollouts after an untimed warm-up one; the process's CPU time is printed beside them,
   with the load average, since the machine may be shared. Each timed rollout is its own
-  ``learn`` call, so setups can be interleaved (the default beside the reference, and beside
-  every candidate) and a changing load hits them alike; the learning rate is therefore the
-  constant ``ppo.learning_rate`` instead of the linear schedule (the same work).
+  ``learn`` call, so setups can be interleaved (the default beside the reference and the old
+  default, and beside every candidate) and a changing load hits them alike; the learning rate
+  is therefore the constant ``ppo.learning_rate`` instead of the linear schedule (the same
+  work).
 
 The loop measured is the default training loop of :func:`floodrl.experiment.train.train_agent`,
 built from ``params.yaml`` with its profile applied: ``make_training_env`` (``train.n_envs`` copies
 in a :class:`~floodrl.sim.vec_env.BatchedFleetVecEnv` over ``training_tile_list``, i.e. the
-dihedral variants, damaged tiles repeated), ``VecNormalize`` on the reward, SB3's PPO with the
-``ppo.*`` defaults and :class:`~floodrl.policy.FleetPolicy` with ``policy.arch``, torch threads
+dihedral variants, damaged tiles repeated), ``VecNormalize`` on the reward,
+:class:`~floodrl.experiment.fleet_ppo.FleetPPO` (SB3's PPO whose rollouts resample the crops to
+the network's input once per decision and store that in the rollout buffer, under
+``torch.inference_mode``) with the ``ppo.*`` defaults and :class:`~floodrl.policy.FleetPolicy`
+with ``policy.arch`` (its context CNN without the pooling that is the identity at 32 px), torch
+threads
 from ``train.torch_threads`` (:func:`~floodrl.experiment.train.set_torch_threads`) and the
 per-step callbacks (critic warm-up, episode metrics, progress, clock). Left out: the validation
 and checkpoint callbacks (every 20,000 decisions; the initial validation of a cloned start is
@@ -29,28 +34,47 @@ Phases (each in seconds per 1,000 decisions and as a share of the total):
 
 1. ``simulator``: ``BatchedFleetVecEnv.step_wait`` (physics, rendering, auto-resets).
 2. ``policy inference``: the policy's forward passes in the rollouts (``forward`` and the
-   bootstrap ``predict_values`` calls).
+   bootstrap ``predict_values`` calls) and ``FleetPPO.policy_input`` (the resample before them).
 3. ``gradient update``: ``PPO.train``.
 4. ``other``: the rest of ``learn`` (rollout buffer, ``VecNormalize``, callbacks, GAE, tensor
    conversions).
 
 Reference in the same run: SB3's plain ``MultiInputPolicy`` (``CombinedExtractor``: NatureCNN on
-the image) on the same environment with the same PPO settings. ``--candidates`` measures
-speed-ups prototyped here (monkeypatches and subclasses, nothing in ``floodrl`` changed), each
-beside the default measured in the same run; ``--profile`` prints a cProfile of the default loop.
+the image) on the same environment with the same PPO settings (SB3's ``PPO``). Beside them the
+**old default** (``--no-old`` skips it): SB3's ``PPO`` with ``FleetPolicy``, the extractor
+resampling the 96 px crops in every forward pass (every rollout step, every minibatch of every
+epoch) from a buffer of 96 px crops, the context pool computed; ``--check`` shows the default's
+rollouts are the old default's bit for bit (``tests/experiment/test_fleet_ppo.py`` also the
+weights after updates). ``--candidates`` measures speed-ups prototyped here (monkeypatches and
+subclasses, nothing in ``floodrl`` changed), each beside the default measured in the same run;
+``--profile`` prints a cProfile of the default loop.
 
 The train stage's memory on many training tiles is ``benchmarks/train_memory.py``'s (measured on
 a tile store of 1,000 training tiles, beside 10).
 
 Usage::
 
-    python benchmarks/train_throughput.py [--rounds 4] [--no-reference]
+    python benchmarks/train_throughput.py [--rounds 4] [--no-reference] [--no-old] [--check]
         [--candidates all] [--candidate-rounds 3] [--profile]
 
 The last line is ``train decisions/s: <N>``.
 
-Findings (2-core shared machine, 2026-12, 1-minute load 1.0-1.6 with this run; the gains are
-ratios to a default interleaved beside each candidate, which spread by about ±10 % run to run):
+Findings with FleetPPO the default (2-core machine shared with another session and a training
+run, 2026-12-21, 1-minute load 3.5-4.5 during the run, i.e. about half the two cores for it):
+
+* Default loop (FleetPPO) 193 decisions/s beside the old default's 121 (x1.59) and the SB3
+  ``MultiInputPolicy`` reference's 49 (x3.97), interleaved in the same run; per 1,000 decisions
+  the default's simulator 1.27 s, inference 1.14 s, update 2.70 s (52 %), other 0.07 s, the old
+  default's update 5.55 s (67 %) and other 0.40 s. ``--check``: the old default's rollouts bit
+  for bit; batched_bootstrap gave them here too (it need not: a batch of 5 rounds otherwise than
+  5 batches of 1); channels_last values 2.8e-7 apart.
+* Left (same math, other rounding, so not the default): ``channels_last`` x1.27 (update
+  2.70 -> 2.22 s per 1k); ``combined`` (batched_bootstrap + channels_last + sim_threads) x1.18;
+  ``sim_threads`` x0.88 at this load (both cores busy already).
+
+Findings before FleetPPO (the old default then; 2026-12, load 1.0-1.6; the gains are ratios to a
+default interleaved beside each candidate, which spread by about ±10 % run to run; the
+candidates resample_in_env, inference_mode and pool_identity are the default now):
 
 * Default loop 208 decisions/s (SB3 ``MultiInputPolicy`` reference 105); per 1,000 decisions
   simulator 0.79 s, inference 0.81 s, update 3.04 s (63 %), other 0.15 s. cProfile: the
