@@ -10,7 +10,10 @@ The observation holds, for a fleet of ``N`` drones,
   second small CNN (:data:`CONTEXT_CHANNELS` in, ``LateFusionSpec.context_embed`` out, also
   shared across drones) encodes beside the first. :class:`FleetPolicy` hands it to the extractor as
   uint8, which downsamples it (antialiased, in uint8) and only then scales it to [0, 1]:
-  converting and dividing the full-size image first cost a third of a CPU training step.
+  converting and dividing the full-size image first cost a third of a CPU training step. In
+  training, :class:`floodrl.experiment.fleet_ppo.FleetPPO` resamples each decision's image once
+  (:meth:`LateFusionExtractor.resample_observation`) and stores that, so the extractor receives
+  images already at its input size, which it passes on unchanged (the same values).
 * ``vector`` — float32 ``(4·N,)``, drone-major: drone ``i``'s ``x``, ``y`` (normalised by the map
   size), ``sin θ`` and ``cos θ``.
 
