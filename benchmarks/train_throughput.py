@@ -67,7 +67,8 @@ run, 2026-12-21, 1-minute load 3.5-4.5 during the run, i.e. about half the two c
   the default's simulator 1.27 s, inference 1.14 s, update 2.70 s (52 %), other 0.07 s, the old
   default's update 5.55 s (67 %) and other 0.40 s. ``--check``: the old default's rollouts bit
   for bit; batched_bootstrap gave them here too (it need not: a batch of 5 rounds otherwise than
-  5 batches of 1); channels_last values 2.8e-7 apart.
+  5 batches of 1); channels_last values 2.8e-7 apart. A second run (load 4.0-4.7): 153 beside
+  92 (x1.67) and 40 (x3.81). Peak RSS 2.0-2.2 GB with the three loops in one process.
 * Left (same math, other rounding, so not the default): ``channels_last`` x1.27 (update
   2.70 -> 2.22 s per 1k); ``combined`` (batched_bootstrap + channels_last + sim_threads) x1.18;
   ``sim_threads`` x0.88 at this load (both cores busy already).

@@ -82,6 +82,7 @@ def train(cls: type[PPO], params: Params, tiles: list[Any], arch: str,
     return model, seen
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("context", "arch"), [(True, "fast"), (False, "fast"),
                                                (False, "paper")])
 def test_fleet_ppo_trains_as_sb3_ppo_bit_for_bit(base_tiles: list[Any], context: bool,
@@ -117,6 +118,7 @@ def test_fleet_ppo_trains_as_sb3_ppo_bit_for_bit(base_tiles: list[Any], context:
     assert new.observation_space["image"].shape[-1] == 96  # type: ignore[index]
 
 
+@pytest.mark.slow
 def test_agents_of_either_class_load_and_act_alike(tmp_path: Path,
                                                    base_tiles: list[Any]) -> None:
     params = params_for(True)
