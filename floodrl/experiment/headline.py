@@ -97,7 +97,7 @@ def headline(summary: Mapping[str, Mapping[str, Mapping[str, Mapping[str, float 
         if method not in group:
             raise ValueError(f"reports/metrics.json: no {GROUP!r} results of {method!r}")
     best = best_baseline(summary)
-    gains: dict[str, dict[str, dict[str, float | None]]] = {}
+    gains: dict[str, dict[str, dict[str, float]]] = {}
     for key, against, metrics in (("gain", LAWNMOWER, GAIN_VS_LAWNMOWER),
                                   ("gain_vs_best", best, GAIN_VS_BEST)):
         if against is not None:
