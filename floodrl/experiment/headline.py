@@ -72,6 +72,22 @@ def best_baseline(summary: Mapping[str, Mapping[str, Mapping[str, Mapping[str, f
     return max(finite, key=lambda m: finite[m]) if finite else None
 
 
+def _paired(episodes: pd.DataFrame, against: str, confidence: float,
+            metrics: tuple[str, ...]) -> dict[str, dict[str, float]]:
+    """``{metric: {"mean", "ci95", "n"}}`` of the paired agent − ``against`` over all test
+    episodes (:func:`floodrl.experiment.stats.paired_differences`)."""
+    pair = episodes[episodes["method"].isin((AGENT, against))]
+    return paired_differences(pair, against, confidence, metrics, groups=(GROUP,))[GROUP][AGENT]
+
+
+def _put_gain(block: dict[str, float | None], key: str,
+              diff: Mapping[str, float] | None) -> None:
+    """Add ``key`` (the paired mean) and ``<key>_ci95`` to ``block``; nothing for None."""
+    if diff is not None:
+        block[key] = _round(diff["mean"])
+        block[f"{key}_ci95"] = _round(diff["ci95"])
+
+
 def headline(summary: Mapping[str, Mapping[str, Mapping[str, Mapping[str, float | None]]]],
              episodes: pd.DataFrame, confidence: float) -> dict[str, Any]:
     """The headline metrics (module docstring) of one evaluation.
@@ -97,26 +113,17 @@ def headline(summary: Mapping[str, Mapping[str, Mapping[str, Mapping[str, float 
         if method not in group:
             raise ValueError(f"reports/metrics.json: no {GROUP!r} results of {method!r}")
     best = best_baseline(summary)
-    gains: dict[str, dict[str, dict[str, float]]] = {}
-    for key, against, metrics in (("gain", LAWNMOWER, GAIN_VS_LAWNMOWER),
-                                  ("gain_vs_best", best, GAIN_VS_BEST)):
-        if against is not None:
-            pair = episodes[episodes["method"].isin((AGENT, against))]
-            gains[key] = paired_differences(pair, against, confidence, metrics,
-                                            groups=(GROUP,))[GROUP][AGENT]
+    vs_lawnmower = _paired(episodes, LAWNMOWER, confidence, GAIN_VS_LAWNMOWER)
+    vs_best = _paired(episodes, best, confidence, GAIN_VS_BEST) if best is not None else {}
     out: dict[str, Any] = {}
     for metric in METRICS:
         block: dict[str, float | None] = {
             AGENT: _round(group[AGENT][metric]["mean"]),
             LAWNMOWER: _round(group[LAWNMOWER][metric]["mean"])}
-        if "gain" in gains and metric in GAIN_VS_LAWNMOWER:
-            block["gain"] = _round(gains["gain"][metric]["mean"])
-            block["gain_ci95"] = _round(gains["gain"][metric]["ci95"])
+        _put_gain(block, "gain", vs_lawnmower.get(metric))
         if best is not None:
             block["best_baseline"] = _round(group[best][metric]["mean"])
-        if "gain_vs_best" in gains and metric in GAIN_VS_BEST:
-            block["gain_vs_best"] = _round(gains["gain_vs_best"][metric]["mean"])
-            block["gain_vs_best_ci95"] = _round(gains["gain_vs_best"][metric]["ci95"])
+        _put_gain(block, "gain_vs_best", vs_best.get(metric))
         out[metric] = block
     if best is not None:
         out["best_baseline"] = best
