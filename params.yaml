@@ -129,7 +129,7 @@ ppo:                             # stable_baselines3.PPO arguments (tuned on the
   target_kl: null
   normalize_reward: true         # VecNormalize(norm_obs=False): rewards scaled by the return's std
 train:
-  total_timesteps: 10000         # PPO decisions after the cloning, summed over envs (~1 min on 2 cores)
+  total_timesteps: 81920         # PPO decisions after the cloning, summed over envs (~6 min on 2 cores)
   n_envs: 16                     # envs stepped in one process (BatchedFleetVecEnv)
   damaged_tile_repeat: 4         # tiles with targets drawn 4x as often (most tiles are empty)
   augment: dihedral              # dihedral (8 rotations/reflections of every train tile) | none
@@ -157,7 +157,7 @@ train:
   torch_threads: 0               # 0 = one per core (OpenMP waits passively, see floodrl.experiment)
   tile_cache: 64                 # training tiles held in memory at once (~5 MB each), read from the store as drawn
   device: auto                   # auto (CUDA when present) | cpu | cuda
-  eval_every_steps: 2048         # validation on the val tiles (test spawn); best model kept
+  eval_every_steps: 20480        # validation on the val tiles (test spawn); best model kept
   eval_seeds: 2                  # episodes per val tile (and variant) per validation
   max_crash_rate: 0.05           # a validation above this crash rate is not "best" if any is below
   max_coverage_deficit: 0.02     # ...nor one covering > 2 points less than the Lawnmower on val

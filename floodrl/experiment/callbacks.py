@@ -303,7 +303,8 @@ class KeepBestCallback(BaseCallback):
         state: The shared checkpoint state (``best``).
         max_crash_rate: ``train.max_crash_rate``.
         min_coverage: The least coverage of a qualifying row (:func:`coverage_floor`).
-        min_gain: ``train.min_val_gain``: the discovery a row must add to the kept one.
+        min_gain: ``train.min_val_gain``: the discovery a row must add to the start's (step 0,
+            the clone) validation, where there is one, else to the kept one's.
     """
 
     def __init__(self, checkpoint_dir: Path, state: CheckpointState, max_crash_rate: float,
@@ -325,8 +326,10 @@ class KeepBestCallback(BaseCallback):
         parent = self.parent
         assert isinstance(parent, ValidationCallback) and parent.last_row is not None
         row = parent.last_row
+        history = self.state["history"]
+        start = history[0] if history and history[0]["step"] == 0 else None
         if is_better(row, self.state.get("best"), self.max_crash_rate, self.min_coverage,
-                     self.min_gain):
+                     self.min_gain, reference=start):
             self.state["best"] = row
             write_atomic(self.dir / BEST_FILE, lambda tmp: self.model.save(tmp, exclude=_UNSAVED))
         return True

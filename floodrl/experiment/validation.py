@@ -66,14 +66,17 @@ def _score(row: Mapping[str, float]) -> float:
 
 def is_better(row: Mapping[str, float], best: Mapping[str, float] | None,
               max_crash_rate: float, min_coverage: float = -math.inf,
-              min_gain: float = 0.0) -> bool:
+              min_gain: float = 0.0, reference: Mapping[str, float] | None = None) -> bool:
     """Whether validation ``row`` beats ``best``.
 
     A validation *qualifies* when its crash rate is at most ``max_crash_rate`` and its coverage
     at least ``min_coverage``; a qualifying one beats one that does not; among qualifying ones
-    the higher discovery wins, by more than ``min_gain`` (a fraction: a gain within the
-    validation's noise does not replace the kept model); among the others the lower crash rate,
-    then the higher coverage, again by more than ``min_gain``.
+    the higher discovery wins, among the others the lower crash rate, then the higher coverage.
+    A win must also clear ``min_gain`` (a fraction: a gain within the validation's noise does
+    not replace the kept model), measured from ``reference`` where it is given (training passes
+    the start's validation, the clone's), else from ``best``.
+    Measured from the start, the margin does not anchor on a kept checkpoint that itself won by
+    noise: a later row need only beat the kept one and be ``min_gain`` above the start.
     """
     if best is None:
         return True
@@ -85,8 +88,11 @@ def is_better(row: Mapping[str, float], best: Mapping[str, float] | None,
     ok, best_ok = qualifies(row), qualifies(best)
     if ok != best_ok:
         return ok
+    anchor = best if reference is None else reference
     if not ok:
         if row["crash_rate"] != best["crash_rate"]:
             return row["crash_rate"] < best["crash_rate"]
-        return (row.get("coverage") or 0.0) > (best.get("coverage") or 0.0) + min_gain
-    return _score(row) > _score(best) + min_gain
+        coverage = row.get("coverage") or 0.0
+        return (coverage > (best.get("coverage") or 0.0)
+                and coverage > (anchor.get("coverage") or 0.0) + min_gain)
+    return _score(row) > _score(best) and _score(row) > _score(anchor) + min_gain
