@@ -680,9 +680,11 @@ class Train:
         grpo_epochs: Passes over an iteration's sampled decisions.
         grpo_lr: Adam step size of those passes.
         grpo_kl: Weight of ``KL(clone ‖ policy)`` in the update (nats).
-        min_val_gain: What a later checkpoint must add to the kept one to replace it (a
-            fraction): discovery, or coverage where neither reaches the coverage floor;
-            validations on a few tiles differ by about a point from noise.
+        min_val_gain: What a later checkpoint must add to the start's validation (the
+            clone's; the kept one's where training does not validate at step 0) to replace
+            the kept one, which it must also beat (a fraction): discovery, or coverage where
+            neither reaches the coverage floor; validations on a few tiles differ by about a
+            point from noise.
         critic_warmup_steps: PPO decisions during which only the value head learns (the
             policy and the shared feature extractor frozen), so that the first updates of a
             cloned policy do not follow the advantages of an untrained critic.

@@ -205,6 +205,33 @@ def test_a_gain_within_the_margin_does_not_replace_the_kept_model() -> None:
     assert is_better({**clone, "coverage": 0.72}, clone, 0.05, min_coverage=0.73, min_gain=0.01)
 
 
+def test_the_margin_is_measured_from_the_start_not_from_the_kept_checkpoint() -> None:
+    # Validation rows of reports/long_ppo_153k (coverage floor 0.7089): the clone covers too
+    # little, so the first checkpoint within the floor is kept (30,720) although it found only
+    # 0.4 points more; measured from it, 81,920 (+0.7 over it) would never replace it.
+    clone = {"crash_rate": 0.0, "coverage": 0.707137, "discovery": 0.913164}
+    at_30720 = {"crash_rate": 0.0, "coverage": 0.714772, "discovery": 0.916868}
+    at_61440 = {"crash_rate": 0.0, "coverage": 0.717587, "discovery": 0.921926}
+    at_81920 = {"crash_rate": 0.0, "coverage": 0.727958, "discovery": 0.924171}
+    floor = {"max_crash_rate": 0.05, "min_coverage": 0.7089, "min_gain": 0.01}
+    assert is_better(at_30720, clone, **floor, reference=clone)
+    assert not is_better(at_81920, at_30720, **floor)  # anchored on the kept checkpoint
+    assert is_better(at_81920, at_30720, **floor, reference=clone)
+    assert not is_better(at_61440, at_30720, **floor, reference=clone)  # +0.88 over the clone
+    # It must still beat the kept one, and with the start kept the rule is the old one.
+    assert not is_better(at_61440, at_81920, **floor, reference=clone)
+    qualifying_clone = {**clone, "coverage": 0.72}
+    for row in (at_30720, at_61440, at_81920):
+        assert (is_better(row, qualifying_clone, **floor, reference=qualifying_clone)
+                == is_better(row, qualifying_clone, **floor))
+    # Below the floor the coverage fallback is anchored the same way.
+    low = {"crash_rate": 0.0, "coverage": 0.60, "discovery": 0.9}
+    assert is_better({**low, "coverage": 0.605}, {**low, "coverage": 0.602}, **floor,
+                     reference={**low, "coverage": 0.594})
+    assert not is_better({**low, "coverage": 0.605}, {**low, "coverage": 0.602}, **floor,
+                         reference=low)
+
+
 def test_params_out_of_range_are_refused() -> None:
     with pytest.raises(ConfigError, match="train.total_timesteps"):
         from_dict(Train, {"total_timesteps": 0}, "train")
