@@ -8,12 +8,17 @@ poses jumped (a reset the caller did not flag), and returns ``(actions, None)``.
 plans: :meth:`Planner._begin_episode` makes its per-env state at the first decision,
 :meth:`Planner._next_actions` gives the actions of each decision. :class:`ReplayPlanner` is the
 open-loop kind, which picks an action schedule at the first decision and replays it.
+
+A planner whose decisions run in Numba kernels that release the GIL (``nogil=True``) sets
+``threads`` above 1: the decisions of the envs of a batch then run on that many threads, each
+env on its own state, so the actions are the same as one after another.
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
 
@@ -43,15 +48,21 @@ class Planner(ABC, Generic[S]):
     Args:
         n_drones: Drones N.
         map_size_m: Map edge (square) or ``(map_w, map_h)``, metres.
+        threads: Threads deciding the envs of a batch side by side (1 = one after another);
+            only for a planner whose :meth:`_next_actions` releases the GIL and touches no
+            state but its env's.
 
     Raises:
         ValueError: On a non-positive map size.
     """
 
-    def __init__(self, n_drones: int, map_size_m: float | tuple[float, float]) -> None:
+    def __init__(self, n_drones: int, map_size_m: float | tuple[float, float],
+                 threads: int = 1) -> None:
         self.n = int(n_drones)
         self.map_w, self.map_h = map_extent(map_size_m)
         self._envs: list[S | None] = []
+        self.threads = max(1, int(threads))
+        self._pool: ThreadPoolExecutor | None = None
 
     def predict(self, observation: dict[str, NDArray[Any]], state: Any = None,
                 episode_start: NDArray[np.bool_] | None = None,
@@ -78,14 +89,23 @@ class Planner(ABC, Generic[S]):
         starts = (np.zeros(n_env, bool) if episode_start is None
                   else np.asarray(episode_start, bool).reshape(n_env))
         actions = np.ones((n_env, self.n), np.int64)
+        jobs: list[tuple[int, S, NDArray[np.float64], NDArray[Any] | None]] = []
         for e in range(n_env):
             poses = poses_from_vector(vec[e], self.n, self.map_w, self.map_h)
             img = None if image is None else image[e]
             st = self._envs[e]
             if st is None or starts[e] or self._jumped(st, poses):
+                # Episode setup (prior hooks, Python) stays on the caller's thread.
                 st = self._begin_episode(e, poses, img)
                 self._envs[e] = st
-            act = self._next_actions(e, st, poses, img)
+            jobs.append((e, st, poses, img))
+        if self.threads > 1 and n_env > 1:
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(self.threads, thread_name_prefix="planner")
+            decided = list(self._pool.map(lambda job: self._next_actions(*job), jobs))
+        else:
+            decided = [self._next_actions(*job) for job in jobs]
+        for e, act in enumerate(decided):
             if act is not None:
                 actions[e] = act
         return (actions[0] if single else actions), None

@@ -44,6 +44,8 @@ the planner relaxes the margins to zero, then flies the best in-horizon plan.
 from __future__ import annotations
 
 import math
+import os
+import threading
 import time
 from typing import NamedTuple
 
@@ -101,7 +103,7 @@ class Search(NamedTuple):
 
 
 # ---- value map --------------------------------------------------------------------------------
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _reveal(image: NDArray[np.uint8], poses: NDArray[np.float64], prior: NDArray[np.float32],
             seen: NDArray[np.uint8], dmg: NDArray[np.float64], exp: NDArray[np.float64],
             layer_step_m: float, half_m: float, res: float, factor: int,
@@ -145,7 +147,7 @@ def _reveal(image: NDArray[np.uint8], poses: NDArray[np.float64], prior: NDArray
                 exp[gr, gc] += prior[r, cc]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _box_sum(a: NDArray[np.float64], radius: int) -> NDArray[np.float64]:
     """Sum of ``a`` over the ``(2r + 1)²`` window around each cell (zero outside)."""
     h, w = a.shape
@@ -166,7 +168,7 @@ def _box_sum(a: NDArray[np.float64], radius: int) -> NDArray[np.float64]:
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _value_map(prior: NDArray[np.float32], cov: NDArray[np.uint8], dmg: NDArray[np.float64],
                exp: NDArray[np.float64], factor: int, radius: int, strength: float,
                coverage_weight: float) -> NDArray[np.float64]:
@@ -195,7 +197,7 @@ def _value_map(prior: NDArray[np.float32], cov: NDArray[np.uint8], dmg: NDArray[
 
 
 # ---- search -----------------------------------------------------------------------------------
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _sweep(value: NDArray[np.float64], mark: NDArray[np.int64], mark_id: int, x: float, y: float,
            th: float, half_m: float, res: float, cells: NDArray[np.int32], n_cells: int) -> tuple[
                float, int]:
@@ -223,7 +225,7 @@ def _sweep(value: NDArray[np.float64], mark: NDArray[np.int64], mark_id: int, x:
     return total, n_cells
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _corridor(value: NDArray[np.float64], mark: NDArray[np.int64], mark_id: int, x: float,
               y: float, th: float, half_m: float, length_m: float, res: float) -> float:
     """Value of the unmarked planning cells in the ``length_m`` corridor ahead of a footprint."""
@@ -249,7 +251,7 @@ def _corridor(value: NDArray[np.float64], mark: NDArray[np.int64], mark_id: int,
     return total
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def plan_step(poses: NDArray[np.float64], value: NDArray[np.float64], res: float, map_w: float,
               map_h: float, physics: Physics, steps_left: int, search: Search,
               tail: NDArray[np.int64], tail_esc: NDArray[np.int64], has_tail: bool,
@@ -538,7 +540,7 @@ def plan_step(poses: NDArray[np.float64], value: NDArray[np.float64], res: float
     return actions, next_tail, next_esc, status, mid + 1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _stamp_decision(cov: NDArray[np.uint8], tgt: NDArray[np.uint8], poses: NDArray[np.float64],
                     actions: NDArray[np.int64], n_steps: int, physics: Physics,
                     res: float) -> None:
@@ -598,6 +600,8 @@ class GreedyPlanner(Planner[_EnvState]):
         res: Pixel size of the tiles, metres.
         min_grade: Lowest damage grade counted as damaged (``reward.target_min_grade``).
         uniform_prior: The prior probability used without a hook.
+        threads: Threads deciding the envs of a batch side by side (the search kernels release
+            the GIL; the actions do not depend on it); None = one per CPU core.
 
     Raises:
         ValueError: On a non-positive map size.
@@ -610,9 +614,10 @@ class GreedyPlanner(Planner[_EnvState]):
     def __init__(self, fleet: Fleet, sensor: Sensor, observation: Observation,
                  map_size_m: float | tuple[float, float], config: Greedy | None = None,
                  prior_for: PriorHook | None = None, res: float = 2.0, min_grade: int = 1,
-                 uniform_prior: float = 0.0) -> None:
+                 uniform_prior: float = 0.0, threads: int | None = None) -> None:
         config = Greedy() if config is None else config
-        super().__init__(fleet.n_drones, map_size_m)
+        super().__init__(fleet.n_drones, map_size_m,
+                         (os.cpu_count() or 1) if threads is None else threads)
         self.res = float(res)
         self.w_px = int(round(self.map_w / self.res))
         self.h_px = int(round(self.map_h / self.res))
@@ -634,6 +639,7 @@ class GreedyPlanner(Planner[_EnvState]):
         self._zero = np.zeros((self.h_px, self.w_px), np.uint8)
         self.decision_s: list[float] = []
         self.status_counts = np.zeros(4, np.int64)
+        self._count_lock = threading.Lock()  # decisions of a batch may run on several threads
 
     def warmup(self) -> None:
         """Compile (or load from Numba's cache) every kernel with one decision on a blank
@@ -717,7 +723,8 @@ class GreedyPlanner(Planner[_EnvState]):
                 bare, st.tail, st.tail_esc, st.has_tail, st.mark, mark_id)
             if s2 == 0:
                 actions, tail, tail_esc, status = a2, t2, e2, 1
-        self.status_counts[status] += 1
+        with self._count_lock:
+            self.status_counts[status] += 1
         st.mark_id = mark_id
         st.tail, st.tail_esc = tail, tail_esc
         st.has_tail = status <= 1

@@ -149,3 +149,24 @@ def test_batch_and_bad_input() -> None:
     batch = {k: np.stack([o[k] for o in obs]) for k in obs[0]}
     actions, state = planner.predict(batch, episode_start=np.ones(2, bool))
     assert actions.shape == (2, 3) and state is None
+
+
+def test_threads_decide_the_batch_as_one_thread_does() -> None:
+    tiles = [make_tile("village", seed=s) for s in range(3)]
+    flown: dict[int, list[np.ndarray]] = {}
+    for threads in (1, 3):
+        planner = GreedyPlanner(FLEET, SENSOR, Observation(), MAP, Greedy(),
+                                uniform_prior=0.01, threads=threads)
+        envs = [FleetCoverageEnv(tiles, spawn_mode="gaussian_formation") for _ in range(3)]
+        obs = [e.reset(seed=s, options={"tile_index": s})[0] for s, e in enumerate(envs)]
+        start = np.ones(3, bool)
+        steps = []
+        for _ in range(12):
+            batch = {k: np.stack([o[k] for o in obs]) for k in obs[0]}
+            actions, _ = planner.predict(batch, episode_start=start)
+            start = np.zeros(3, bool)
+            steps.append(actions)
+            obs = [e.step(a)[0] for e, a in zip(envs, actions, strict=True)]
+        flown[threads] = steps
+        assert planner.status_counts.sum() == 36  # every decision counted once
+    assert all(np.array_equal(a, b) for a, b in zip(flown[1], flown[3], strict=True))
