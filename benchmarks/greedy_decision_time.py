@@ -13,6 +13,9 @@ on the values, only on the depth, the beam and the fleet.
 
 Usage: ``python benchmarks/greedy_decision_time.py [--episodes 6] [--depth 3] [--beam 8]``.
 The last line is ``greedy decision ms (median, one core): <X>``; the budget is 50 ms.
+``--batch 4`` adds the batched case the teacher, DAgger and the evaluation fly: ``--batch`` envs
+side by side, decided on one thread and on ``--threads`` threads in alternating repeats of one
+run, and prints ``greedy batch decisions/s: 1 thread <A>, <T> threads <B> (x<B/A>)``.
 """
 
 from __future__ import annotations
@@ -39,6 +42,9 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=6)
     parser.add_argument("--depth", type=int, default=None)
     parser.add_argument("--beam", type=int, default=None)
+    parser.add_argument("--batch", type=int, default=0, help="envs side by side (0 = skip)")
+    parser.add_argument("--threads", type=int, default=os.cpu_count() or 1)
+    parser.add_argument("--repeats", type=int, default=2)
     args = parser.parse_args()
     try:
         greedy = load_params().baselines.greedy
@@ -84,7 +90,50 @@ def main() -> None:
     print(f"wall ms per decision: median {np.median(w):.2f}  p95 {np.percentile(w, 95):.2f}  "
           f"max {w.max():.2f}")
     print(f"decisions within 50 ms: {100.0 * np.mean(c <= 50.0):.1f} %")
+    if args.batch > 1:
+        rates = _batch_rates(tiles, greedy, args.batch, args.threads, args.episodes,
+                             args.repeats, fleet, sensor, observation)
+        one, many = np.median(rates[1]), np.median(rates[args.threads])
+        print(f"greedy batch decisions/s: 1 thread {one:.0f}, {args.threads} threads "
+              f"{many:.0f} (x{many / one:.2f})")
     print(f"greedy decision ms (median, one core): {np.median(c):.2f}")
+
+
+def _batch_rates(tiles: list, greedy: Greedy, batch: int, threads: int, episodes: int,
+                 repeats: int, fleet: Fleet, sensor: Sensor,
+                 observation: Observation) -> dict[int, list[float]]:
+    """Env decisions per second of ``batch`` envs flown side by side, per thread count."""
+    envs = [FleetCoverageEnv(tiles, fleet=fleet, sensor=sensor, observation=observation,
+                             spawn_mode="gaussian_formation") for _ in range(batch)]
+
+    def prior(e: int) -> np.ndarray:
+        tile = tiles[int(envs[e].sim.env_tile[0])]
+        return np.where(tile.infra == INFRA_BUILDING, 0.3, 0.001).astype(np.float32)
+
+    rates: dict[int, list[float]] = {1: [], threads: []}
+    for _ in range(repeats):
+        for n in (1, threads):
+            planner = GreedyPlanner(fleet, sensor, observation, 1000.0, greedy,
+                                    prior_for=prior, threads=n)
+            planner.warmup()
+            decisions, seconds = 0, 0.0
+            for ep in range(max(1, episodes // batch)):
+                obs = [env.reset(seed=ep * batch + i, options={"tile_index": i % len(tiles)})[0]
+                       for i, env in enumerate(envs)]
+                start = np.ones(batch, bool)
+                done = np.zeros(batch, bool)
+                while not done.all():
+                    stacked = {k: np.stack([o[k] for o in obs]) for k in obs[0]}
+                    t = time.perf_counter()
+                    actions, _ = planner.predict(stacked, episode_start=start)
+                    seconds += time.perf_counter() - t
+                    decisions += int((~done).sum())
+                    start = np.zeros(batch, bool)
+                    for i in np.flatnonzero(~done):
+                        obs[i], _, term, trunc, _ = envs[i].step(actions[i])
+                        done[i] = term or trunc
+            rates[n].append(decisions / seconds)
+    return rates
 
 
 def _poses(obs: dict[str, np.ndarray], planner: GreedyPlanner) -> np.ndarray:
