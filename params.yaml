@@ -129,7 +129,7 @@ ppo:                             # stable_baselines3.PPO arguments (tuned on the
   target_kl: null
   normalize_reward: true         # VecNormalize(norm_obs=False): rewards scaled by the return's std
 train:
-  total_timesteps: 81920         # PPO decisions after the cloning, summed over envs (~6 min on 2 cores)
+  total_timesteps: 40960         # PPO decisions after the cloning, summed over envs (~5 min on 2 cores)
   n_envs: 16                     # envs stepped in one process (BatchedFleetVecEnv)
   damaged_tile_repeat: 4         # tiles with targets drawn 4x as often (most tiles are empty)
   augment: dihedral              # dihedral (8 rotations/reflections of every train tile) | none
@@ -137,10 +137,10 @@ train:
   seed: 0
   shield: none                   # shield in training: none | policy (flown = learned) | env
   imitation: greedy              # clone the greedy planner before PPO (not in the paper) | none
-  imitation_episodes: 160        # teacher episodes on the training tiles (training spawn)
+  imitation_episodes: 120        # teacher episodes on the training tiles (training spawn)
   imitation_epochs: 12           # per fit; val discovery rose with epochs (16 vs 8) and rounds
   imitation_lr: 0.001
-  dagger_rounds: 3               # DAgger: the clone flies, the planner labels, clone again
+  dagger_rounds: 2               # DAgger: the clone flies, the planner labels, clone again
   dagger_episodes: 80            # clone episodes per DAgger round
   dagger_epochs: 4               # passes after each round, on from the clone (null = imitation_epochs)
   exit_iterations: 0             # expert iteration after the clone: best of the teacher and
