@@ -4,8 +4,8 @@
 reward:                          # paper values in floodrl.config.Reward; tuned on the val tiles:
   pixel: 0.0015                  #   paper 1e-4 (the agent then gave up 8 points of coverage)
   flood: 0.002                   #   paper 0.02, 0.05, 0.10: the flood term outweighed damage
-  damaged: 0.1                   #   30:1 on flooded tiles
-  destroyed: 0.15
+  damaged: 0.3                   #   90:1 on flooded tiles; 0.1 kept the clone (PPO lost discovery on val)
+  destroyed: 0.45
   survival: 0.01
   time: 0.005
   crash: 500.0
