@@ -177,6 +177,7 @@ stages:
       - floodrl/sim/render.py
       - floodrl/sim/shield.py
       - floodrl/sim/spawn.py
+      - floodrl/sim/threads.py
       - floodrl/sim/vec_env.py
       - floodrl/tile.py
       - pipeline/train.py
@@ -252,6 +253,7 @@ stages:
       - floodrl/sim/render.py
       - floodrl/sim/shield.py
       - floodrl/sim/spawn.py
+      - floodrl/sim/threads.py
       - floodrl/tile.py
       - pipeline/evaluate.py
       - data/params.ok
@@ -336,6 +338,7 @@ stages:
       - floodrl/sim/render.py
       - floodrl/sim/shield.py
       - floodrl/sim/spawn.py
+      - floodrl/sim/threads.py
       - floodrl/tile.py
       - pipeline/figures.py
       - data/params.ok

@@ -63,6 +63,7 @@ stages:
       - floodrl/sim/render.py
       - floodrl/sim/shield.py
       - floodrl/sim/spawn.py
+      - floodrl/sim/threads.py
       - floodrl/sim/vec_env.py
       - floodrl/tile.py
       - pipeline/hpo.py

@@ -32,6 +32,7 @@ from tqdm import tqdm
 
 from floodrl.config import Params
 from floodrl.sim.env import FleetCoverageEnv
+from floodrl.sim.threads import step_each
 from floodrl.tile import Tile, TileSet
 
 log = logging.getLogger(__name__)
@@ -209,8 +210,8 @@ def collect_demonstrations(tiles: Sequence[Tile], teacher: Teacher, n_episodes: 
                 rows = _Rows.like(image, batch["vector"], act,
                                   RESERVE * rounds * n_envs * bank[0].sim.n_dec)
             rows.write(image, batch["vector"][live], act[live])
-            for i in live:
-                ob, _, terminated, truncated, _ = bank[i].step(flown[i])
+            for i, (ob, _, terminated, truncated, _) in zip(
+                    live, step_each(bank, flown, live.tolist()), strict=True):
                 obs[i] = ob
                 done[i] = bool(terminated or truncated)
         bar.update(n_envs)

@@ -41,6 +41,7 @@ from floodrl.config import Fleet, Observation, Reward, Sensor, Spawn
 from floodrl.io import atomic_path
 from floodrl.policy import FleetPolicy, LateFusionExtractor, LateFusionSpec
 from floodrl.sim.env import FleetCoverageEnv
+from floodrl.sim.threads import step_each
 from floodrl.tile import Tile
 
 # Columns of the per-episode table, in order (curves are kept apart, see EpisodeTable).
@@ -357,10 +358,11 @@ def run_episodes(
                                                     episode_start=episode_start,
                                                     deterministic=deterministic)
                 episode_start = np.zeros(len(bank), dtype=bool)
-                for i, env in enumerate(bank):
-                    if done[i]:
-                        continue  # finished episodes keep their last observation in the batch
-                    ob, rew, terminated, truncated, info = env.step(np.asarray(actions[i]))
+                # Finished episodes keep their last observation in the batch.
+                live = np.flatnonzero(~done).tolist()
+                stepped = step_each(bank, [np.asarray(a) for a in actions], live)
+                for i, (ob, rew, terminated, truncated, info) in zip(live, stepped, strict=True):
+                    env = bank[i]
                     obs[i] = ob
                     returns[i] += float(rew)
                     if terminated or truncated:

@@ -54,7 +54,7 @@ NO_CONTEXT = np.zeros((1, 2, 1, 1), np.uint8)  # the context argument when there
 Map = tuple[int, int, int, int, int, int]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def dihedral_map(k: int, n1: int) -> tuple[int, int, int, int, int, int]:
     """Cell ``(r, c)`` of variant ``k`` of a square ``(n1 + 1)²`` grid is stored cell
     ``(a0 + ar·r + ac·c, b0 + br·r + bc·c)``; returns ``(a0, ar, ac, b0, br, bc)``.
@@ -82,7 +82,7 @@ def dihedral_map(k: int, n1: int) -> tuple[int, int, int, int, int, int]:
 IDENTITY: Map = (0, 1, 0, 0, 0, 1)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _clip_interval(lo: float, hi: float, a: float, b: float, half: float) -> tuple[float, float]:
     """Intersect ``[lo, hi]`` with the set of ``t`` where ``|a·t + b| <= half``."""
     if abs(a) < 1e-12:
@@ -96,7 +96,7 @@ def _clip_interval(lo: float, hi: float, a: float, b: float, half: float) -> tup
     return max(lo, t1), min(hi, t2)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _row_interval(row: int, x: float, y: float, c: float, s: float, half_m: float, res: float,
                   map_h: float, w_px: int) -> tuple[int, int]:
     """Columns ``[c0, c1]`` of grid row ``row`` whose cell centres lie in the footprint.
@@ -115,7 +115,7 @@ def _row_interval(row: int, x: float, y: float, c: float, s: float, half_m: floa
     return c0, c1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _row_range(x: float, y: float, c: float, s: float, half_m: float, res: float, map_h: float,
                h_px: int) -> tuple[int, int]:
     """Grid rows ``[r0, r1]`` that the footprint's bounding box touches."""
@@ -125,7 +125,7 @@ def _row_range(x: float, y: float, c: float, s: float, half_m: float, res: float
     return r0, r1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _stamp_span(cov: NDArray[np.uint8], tgt: NDArray[np.uint8], row: int, c0: int, c1: int,
                 gains: NDArray[np.int64], m: Map) -> None:
     a0, ar, ac, b0, br, bc = m
@@ -148,7 +148,7 @@ def _stamp_span(cov: NDArray[np.uint8], tgt: NDArray[np.uint8], row: int, c0: in
     gains[3] += n_des
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def stamp_footprint(cov: NDArray[np.uint8], tgt: NDArray[np.uint8], x: float, y: float,
                     heading: float, half_m: float, res: float, gains: NDArray[np.int64],
                     prev_x: float = math.nan, prev_y: float = math.nan,
@@ -210,7 +210,7 @@ def stamp_footprint(cov: NDArray[np.uint8], tgt: NDArray[np.uint8], x: float, y:
                 _stamp_span(cov, tgt, row, p1 + 1, c1, gains, m)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def stamp_fleet(cov: NDArray[np.uint8], tgt: NDArray[np.uint8], poses: NDArray[np.float64],
                 half_m: float, res: float, gains: NDArray[np.int64], k: int = 0) -> None:
     """Stamp the footprints of all drones of one env (``poses`` ``(N, 3)``) into ``cov``
@@ -277,7 +277,7 @@ class CropSpec(NamedTuple):
     res: float
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _step_env(e: int, fa: FleetArrays, actions: NDArray[np.int64], physics: Physics,
               res: float) -> None:
     """One decision of env ``e`` (see :func:`step_batch`)."""
@@ -336,7 +336,7 @@ def _step_env(e: int, fa: FleetArrays, actions: NDArray[np.int64], physics: Phys
             break
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def step_batch(fa: FleetArrays, actions: NDArray[np.int64], physics: Physics,
                res: float) -> None:
     """Advance every env of the batch by one decision (up to ``action_repeat`` physics steps).
@@ -357,7 +357,7 @@ def step_batch(fa: FleetArrays, actions: NDArray[np.int64], physics: Physics,
         _step_env(e, fa, actions, physics, res)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _crop_frame(x: float, y: float, c: float, s: float, step_m: float, res: float, map_h: float,
                 p: int) -> tuple[float, float, float, float, float, float]:
     """Affine map of crop pixel ``(i, j)`` to fractional grid ``(row, col)``.
@@ -373,7 +373,7 @@ def _crop_frame(x: float, y: float, c: float, s: float, step_m: float, res: floa
     return row0, col0, k * s, -k * c, k * c, k * s
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _span(a: float, da: float, lim: int, p: int) -> tuple[int, int]:
     """Integers ``j`` in ``[0, p)`` with ``0 <= a + j·da < lim``, as ``[j0, j1]`` (empty when
     ``j0 > j1``).
@@ -400,7 +400,7 @@ def _span(a: float, da: float, lim: int, p: int) -> tuple[int, int]:
     return j0, j1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def footprint_crop_range(p: int, layer_step_m: float, half_m: float) -> tuple[int, int]:
     """Crop rows (and columns) ``[lo, hi]`` whose pixel centres lie inside the camera footprint.
 
@@ -414,7 +414,7 @@ def footprint_crop_range(p: int, layer_step_m: float, half_m: float) -> tuple[in
     return lo, hi
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _crop_row(frame: tuple[float, float, float, float, float, float], i: int, h_px: int,
               w_px: int, p: int) -> tuple[float, float, int, int]:
     """Row ``i`` of a ``p × p`` crop: the fractional grid ``(row, col)`` of its pixel 0 and the
@@ -431,7 +431,7 @@ def _crop_row(frame: tuple[float, float, float, float, float, float], i: int, h_
     return ri, ci, j0, j1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _crop_layers(lay: NDArray[np.uint8], frame: tuple[float, float, float, float, float, float],
                  o0: NDArray[np.uint8], o1: NDArray[np.uint8], o2: NDArray[np.uint8],
                  lo: int, hi: int, m: Map) -> None:
@@ -461,7 +461,7 @@ def _crop_layers(lay: NDArray[np.uint8], frame: tuple[float, float, float, float
             o2[i, j] = 0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _crop_plane(grid: NDArray[np.uint8],
                 frame: tuple[float, float, float, float, float, float],
                 o: NDArray[np.uint8], fill: int, m: Map) -> None:
@@ -483,7 +483,7 @@ def _crop_plane(grid: NDArray[np.uint8],
             o[i, j] = fill
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _render_env(e: int, m: int, poses: NDArray[np.float64], cov: NDArray[np.uint8],
                 env_tile: NDArray[np.int64], env_k: NDArray[np.int64], crops: CropSpec,
                 out: NDArray[np.uint8]) -> None:
@@ -517,7 +517,7 @@ def _render_env(e: int, m: int, poses: NDArray[np.float64], cov: NDArray[np.uint
             _crop_plane(grid, frame, out[m, k + 6], COVERED, IDENTITY)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def render_batch(poses: NDArray[np.float64], env_idx: NDArray[np.int64],
                  cov: NDArray[np.uint8], env_tile: NDArray[np.int64], env_k: NDArray[np.int64],
                  crops: CropSpec, out: NDArray[np.uint8]) -> None:
@@ -550,7 +550,7 @@ def render_batch(poses: NDArray[np.float64], env_idx: NDArray[np.int64],
         _render_env(env_idx[m], m, poses, cov, env_tile, env_k, crops, out)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def step_render_batch(fa: FleetArrays, actions: NDArray[np.int64], physics: Physics, res: float,
                       crops: CropSpec, out: NDArray[np.uint8]) -> None:
     """:func:`step_batch` then :func:`render_batch` of every env, env by env.

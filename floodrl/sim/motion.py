@@ -104,13 +104,13 @@ def escape_decisions(escape_straight_m: float, step_m: float, action_repeat: int
     return int(round(escape_straight_m / (step_m * action_repeat)))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def circle_steps(dtheta: float) -> int:
     """Physics steps of one full circle at ``dtheta`` radians per step."""
     return int(math.ceil(2.0 * math.pi / dtheta - 1e-9))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def advance(x: float, y: float, th: float, action: int, step: float,
             dtheta: float) -> tuple[float, float, float]:
     """One physics step of one drone: move ``step`` metres along ``th``, then turn by
@@ -126,13 +126,13 @@ def advance(x: float, y: float, th: float, action: int, step: float,
     return nx, ny, nth
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def inside(x: float, y: float, map_w: float, map_h: float, margin: float) -> bool:
     """Whether ``(x, y)`` (metres) lies at least ``margin`` metres inside the map."""
     return margin <= x <= map_w - margin and margin <= y <= map_h - margin
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def first_close(ta: NDArray[np.float64], tb: NDArray[np.float64], sep: float, stop: int,
                 start: int = 0, stride: int = 1) -> int:
     """First step ``t`` in ``range(start, stop, stride)`` at which two tracks ``(T, 2+)``
@@ -146,7 +146,7 @@ def first_close(ta: NDArray[np.float64], tb: NDArray[np.float64], sep: float, st
     return stop
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def fly_decisions(out: NDArray[np.float64], x: float, y: float, th: float,
                   actions: NDArray[np.int64], action_repeat: int, n_steps: int, step: float,
                   dtheta: float) -> tuple[float, float, float]:
@@ -174,7 +174,7 @@ def fly_decisions(out: NDArray[np.float64], x: float, y: float, th: float,
     return x, y, th
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def fly_escape(out: NDArray[np.float64], x: float, y: float, th: float, n_straight: int,
                turn: int, n_steps: int, step: float, dtheta: float, map_w: float, map_h: float,
                margin: float) -> bool:
@@ -197,7 +197,7 @@ def fly_escape(out: NDArray[np.float64], x: float, y: float, th: float, n_straig
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def circle_template(n: int, turn: int, step: float, dtheta: float) -> NDArray[np.float64]:
     """``(n, 2)`` positions after each of ``n`` physics steps of circling with action ``turn``
     from pose ``(0, 0, 0)``, flown with :func:`advance`."""

@@ -174,7 +174,7 @@ class ShieldScratch(NamedTuple):
     feasible: Memo
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _fly(out: NDArray[np.float64], x: float, y: float, th: float, plan: NDArray[np.int64],
          n_straight: int, turn: int, fl: Flight) -> tuple[float, int]:
     """Fly one plan (its decisions, then an escape) and record its track.
@@ -229,7 +229,7 @@ def _fly(out: NDArray[np.float64], x: float, y: float, th: float, plan: NDArray[
     return margin, crash
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _ensure(d: int, a: int, o: int, poses: NDArray[np.float64], stamp: int, fl: Flight,
             trk: Tracks) -> None:
     """Compute the track of drone ``d``, first action ``a``, option ``o`` unless cached."""
@@ -244,7 +244,7 @@ def _ensure(d: int, a: int, o: int, poses: NDArray[np.float64], stamp: int, fl: 
         trk.crash[d, a, c, e] = cr
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _pair_ok(u: int, ou: int, v: int, ov: int, acts: NDArray[np.int64], tier: int, sep: float,
              stamp: int, tracks: NDArray[np.float64], pair_of: NDArray[np.int64], pairs: Memo,
              n_esc: int) -> bool:
@@ -268,7 +268,7 @@ def _pair_ok(u: int, ou: int, v: int, ov: int, acts: NDArray[np.int64], tier: in
     return pairs.val[tier, pi, i, j] == 1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _pair_feasible(u: int, v: int, acts: NDArray[np.int64], tier: int, border_m: float,
                    sep: float, poses: NDArray[np.float64], stamp: int, fl: Flight, trk: Tracks,
                    pair_of: NDArray[np.int64], pairs: Memo, feasible: Memo) -> bool:
@@ -301,7 +301,7 @@ def _pair_feasible(u: int, v: int, acts: NDArray[np.int64], tier: int, border_m:
     return found
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _joint_safe(acts: NDArray[np.int64], drone_order: NDArray[np.int64], tier: int,
                 border_m: float, sep: float, poses: NDArray[np.float64], stamp: int, fl: Flight,
                 trk: Tracks, pair_of: NDArray[np.int64], pairs: Memo, feasible: Memo) -> bool:
@@ -379,7 +379,7 @@ def _joint_safe(acts: NDArray[np.int64], drone_order: NDArray[np.int64], tier: i
         conf[level] = 0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _joint_latest(acts: NDArray[np.int64], bound: int, min_sep: float,
                   poses: NDArray[np.float64], stamp: int, fl: Flight, trk: Tracks,
                   pair_of: NDArray[np.int64], first: Memo) -> int:
@@ -443,7 +443,7 @@ def _joint_latest(acts: NDArray[np.int64], bound: int, min_sep: float,
     return best
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def shield_batch(poses: NDArray[np.float64], proposed: NDArray[np.int64], tbl: ShieldTables,
                  scr: ShieldScratch, border_margin: float, sep_margin: float,
                  stamp: int) -> tuple[NDArray[np.int64], NDArray[np.int64], int]:

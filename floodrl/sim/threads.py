@@ -1,0 +1,42 @@
+"""Stepping several single environments side by side on threads.
+
+The simulator's step is one Numba call that releases the GIL (``nogil=True``), so the envs of
+a bank (one :class:`~floodrl.sim.env.FleetCoverageEnv` per seed, as the evaluation and the
+imitation fly them) can step on one thread each. Every env owns its state (the planes it reads
+are shared read-only, and resets, which acquire planes, stay on the caller's thread), so the
+results are the same as stepping them one after another.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
+_POOL: ThreadPoolExecutor | None = None
+
+
+def _pool() -> ThreadPoolExecutor:
+    global _POOL
+    if _POOL is None:
+        _POOL = ThreadPoolExecutor(os.cpu_count() or 1, thread_name_prefix="env-step")
+    return _POOL
+
+
+def step_each(envs: Sequence[Any], actions: Sequence[Any], indices: Sequence[int]
+              ) -> list[tuple[Any, float, bool, bool, dict[str, Any]]]:
+    """``envs[i].step(actions[i])`` for each ``i`` of ``indices``, in that order.
+
+    Args:
+        envs: Gymnasium environments that share no mutable state.
+        actions: One action per env (indexed like ``envs``).
+        indices: The envs to step.
+
+    Returns:
+        Each stepped env's ``(observation, reward, terminated, truncated, info)``, in the order
+        of ``indices``.
+    """
+    if len(indices) < 2 or (os.cpu_count() or 1) < 2:
+        return [envs[i].step(actions[i]) for i in indices]
+    return list(_pool().map(lambda i: envs[i].step(actions[i]), indices))

@@ -1,0 +1,39 @@
+"""Envs stepped side by side on threads give what they give one after another."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from floodrl.sim import FleetCoverageEnv, make_tile
+from floodrl.sim.threads import step_each
+
+
+def _fly(threaded: bool) -> list[tuple[np.ndarray, np.ndarray, float, bool]]:
+    tiles = [make_tile("village", seed=s) for s in range(2)]
+    bank = [FleetCoverageEnv(tiles, spawn_mode="gaussian_formation") for _ in range(4)]
+    for i, env in enumerate(bank):
+        env.reset(seed=i, options={"tile_index": i % 2})
+    rng = np.random.default_rng(0)
+    out = []
+    live = list(range(len(bank)))
+    for _ in range(20):
+        actions = [rng.integers(0, 3, size=3) for _ in bank]
+        stepped = (step_each(bank, actions, live) if threaded
+                   else [bank[i].step(actions[i]) for i in live])
+        for i, (ob, reward, terminated, truncated, _) in zip(list(live), stepped, strict=True):
+            out.append((ob["image"], ob["vector"], reward, terminated or truncated))
+            if terminated or truncated:
+                live.remove(i)
+    return out
+
+
+def test_threaded_steps_equal_sequential_ones() -> None:
+    a, b = _fly(threaded=False), _fly(threaded=True)
+    assert len(a) == len(b) > 40
+    for (img_a, vec_a, r_a, d_a), (img_b, vec_b, r_b, d_b) in zip(a, b, strict=True):
+        assert np.array_equal(img_a, img_b) and np.array_equal(vec_a, vec_b)
+        assert r_a == r_b and d_a == d_b
+
+
+def test_one_env_or_none_steps_inline() -> None:
+    assert step_each([], [], []) == []
