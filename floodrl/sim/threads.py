@@ -14,6 +14,8 @@ from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
+from numpy.typing import NDArray
+
 _POOL: ThreadPoolExecutor | None = None
 
 
@@ -24,7 +26,7 @@ def _pool() -> ThreadPoolExecutor:
     return _POOL
 
 
-def step_each(envs: Sequence[Any], actions: Sequence[Any], indices: Sequence[int]
+def step_each(envs: Sequence[Any], actions: Sequence[Any] | NDArray[Any], indices: Sequence[int]
               ) -> list[tuple[Any, float, bool, bool, dict[str, Any]]]:
     """``envs[i].step(actions[i])`` for each ``i`` of ``indices``, in that order.
 
