@@ -10,7 +10,7 @@ plans: :meth:`Planner._begin_episode` makes its per-env state at the first decis
 open-loop kind, which picks an action schedule at the first decision and replays it.
 
 A planner whose decisions run in Numba kernels that release the GIL (``nogil=True``) sets
-``threads`` above 1: the decisions of the envs of a batch then run on that many threads, each
+``threads`` above 1: the decisions of the envs of a batch then run one thread per core, each
 env on its own state, so the actions are the same as one after another.
 """
 
@@ -18,7 +18,6 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
 
@@ -26,6 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from floodrl.sim.motion import map_extent, poses_from_vector
+from floodrl.sim.threads import map_threaded
 
 S = TypeVar("S")
 # ``prior_for(env_index) -> (H, W)`` damage probabilities of the tile env ``env_index`` plays.
@@ -48,9 +48,9 @@ class Planner(ABC, Generic[S]):
     Args:
         n_drones: Drones N.
         map_size_m: Map edge (square) or ``(map_w, map_h)``, metres.
-        threads: Threads deciding the envs of a batch side by side (1 = one after another);
-            only for a planner whose :meth:`_next_actions` releases the GIL and touches no
-            state but its env's.
+        threads: Above 1, the envs of a batch decide side by side, one thread per core
+            (:func:`floodrl.sim.threads.map_threaded`); only for a planner whose
+            :meth:`_next_actions` releases the GIL and touches no state but its env's.
 
     Raises:
         ValueError: On a non-positive map size.
@@ -62,7 +62,6 @@ class Planner(ABC, Generic[S]):
         self.map_w, self.map_h = map_extent(map_size_m)
         self._envs: list[S | None] = []
         self.threads = max(1, int(threads))
-        self._pool: ThreadPoolExecutor | None = None
 
     def predict(self, observation: dict[str, NDArray[Any]], state: Any = None,
                 episode_start: NDArray[np.bool_] | None = None,
@@ -99,10 +98,8 @@ class Planner(ABC, Generic[S]):
                 st = self._begin_episode(e, poses, img)
                 self._envs[e] = st
             jobs.append((e, st, poses, img))
-        if self.threads > 1 and n_env > 1:
-            if self._pool is None:
-                self._pool = ThreadPoolExecutor(self.threads, thread_name_prefix="planner")
-            decided = list(self._pool.map(lambda job: self._next_actions(*job), jobs))
+        if self.threads > 1:
+            decided = map_threaded(lambda job: self._next_actions(*job), jobs)
         else:
             decided = [self._next_actions(*job) for job in jobs]
         for e, act in enumerate(decided):

@@ -1,4 +1,4 @@
-"""Stepping several single environments side by side on threads.
+"""Stepping several single environments (or deciding for them) side by side on threads.
 
 The simulator's step is one Numba call that releases the GIL (``nogil=True``), so the envs of
 a bank (one :class:`~floodrl.sim.env.FleetCoverageEnv` per seed, as the evaluation and the
@@ -10,13 +10,15 @@ results are the same as stepping them one after another.
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from typing import Any
+from typing import Any, TypeVar
 
 from numpy.typing import NDArray
 
 _POOL: ThreadPoolExecutor | None = None
+T = TypeVar("T")
+R = TypeVar("R")
 
 
 def _pool() -> ThreadPoolExecutor:
@@ -24,6 +26,14 @@ def _pool() -> ThreadPoolExecutor:
     if _POOL is None:
         _POOL = ThreadPoolExecutor(os.cpu_count() or 1, thread_name_prefix="env-step")
     return _POOL
+
+
+def map_threaded(fn: Callable[[T], R], items: Sequence[T]) -> list[R]:
+    """``[fn(x) for x in items]``, on one thread per core where there are several items and
+    cores (for ``fn`` that spends its time in GIL-free Numba calls on state of its own)."""
+    if len(items) < 2 or (os.cpu_count() or 1) < 2:
+        return [fn(x) for x in items]
+    return list(_pool().map(fn, items))
 
 
 def step_each(envs: Sequence[Any], actions: Sequence[Any] | NDArray[Any], indices: Sequence[int]
@@ -39,6 +49,4 @@ def step_each(envs: Sequence[Any], actions: Sequence[Any] | NDArray[Any], indice
         Each stepped env's ``(observation, reward, terminated, truncated, info)``, in the order
         of ``indices``.
     """
-    if len(indices) < 2 or (os.cpu_count() or 1) < 2:
-        return [envs[i].step(actions[i]) for i in indices]
-    return list(_pool().map(lambda i: envs[i].step(actions[i]), indices))
+    return map_threaded(lambda i: envs[i].step(actions[i]), indices)
