@@ -30,6 +30,7 @@ margin. From then on it replays it, open loop.
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -41,11 +42,12 @@ from numpy.typing import NDArray
 
 from floodrl.config import FixedPattern, Fleet, PriorLawnmower, Reward, Sensor, Spawn, replace
 from floodrl.planners.base import Planner, ReplayPlanner
-from floodrl.planners.flights import fly_controllers
+from floodrl.planners.flights import covered_sums, fly_controllers
 from floodrl.planners.prior_lawnmower import TunedLawnmower, candidates, fly_candidates
 from floodrl.sim import kernels
 from floodrl.sim.motion import Physics
 from floodrl.sim.spawn import EDGES, gaussian_formation
+from floodrl.sim.threads import map_threaded
 from floodrl.tile import Tile
 
 # Quarter turns (counter-clockwise) that bring each entry edge onto the canonical south edge.
@@ -117,7 +119,7 @@ def _rollout(poses0: NDArray[np.float64], schedule: NDArray[np.int64], h_px: int
     return score, covered / (h_px * w_px), border, min_pair, code
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def rollout_many(poses0: NDArray[np.float64], schedules: NDArray[np.int64], h_px: int,
                  w_px: int, res: float, physics: Physics, weights: NDArray[np.float64],
                  out: NDArray[np.float64]) -> None:
@@ -156,9 +158,15 @@ def fly(poses0: NDArray[np.float64], schedules: NDArray[np.int64], physics: Phys
     w = np.zeros(shape, np.float64) if weights is None else np.ascontiguousarray(weights,
                                                                                  np.float64)
     out = np.zeros((schedules.shape[0], poses0.shape[0], 5), np.float64)
-    rollout_many(np.ascontiguousarray(poses0, np.float64),
-                 np.ascontiguousarray(schedules, np.int64), h_px, w_px, float(res), physics, w,
-                 out)
+    starts = np.ascontiguousarray(poses0, np.float64)
+    scheds = np.ascontiguousarray(schedules, np.int64)
+    # The schedules fly in blocks, one thread per core (the kernel releases the GIL); every
+    # rollout is independent, so the results are those of one call.
+    n_blocks = max(1, min(len(scheds), os.cpu_count() or 1))
+    bounds = np.linspace(0, len(scheds), n_blocks + 1).round().astype(int)
+    blocks = [(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
+    map_threaded(lambda ab: rollout_many(starts, scheds[ab[0]:ab[1]], h_px, w_px, float(res),
+                                         physics, w, out[ab[0]:ab[1]]), blocks)
     return out
 
 
@@ -303,7 +311,7 @@ def _best_layout(train_tiles: Sequence[Tile], weights: NDArray[np.float64],
     scheds = []
     for spawn_poses in spawns:
         fl = fly_candidates(cands, spawn_poses, fleet, sensor, shape, res, margins)
-        total += fl.covered.reshape(len(cands), -1) @ weights.ravel()
+        total += covered_sums(fl.covered, weights)
         total += config.coverage_weight * fl.coverage
         ok &= fl.safe
         order = np.argsort(spawn_poses[:, 0], kind="stable")

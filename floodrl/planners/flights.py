@@ -11,12 +11,41 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 from floodrl.config import Fleet, Observation, Reward, Sensor, Spawn
 from floodrl.planners.base import Planner
 from floodrl.sim.env import FleetSimulator
 from floodrl.tile import Tile
+
+
+@njit(cache=True, nogil=True)
+def _covered_sums(covered: NDArray[np.bool_], weights: NDArray[np.float64],
+                  out: NDArray[np.float64]) -> None:
+    for c in range(covered.shape[0]):
+        acc = 0.0
+        for j in range(covered.shape[1]):
+            if covered[c, j]:
+                acc += weights[j]
+        out[c] = acc
+
+
+def covered_sums(covered: NDArray[np.bool_], weights: NDArray[np.floating]) -> NDArray[np.float64]:
+    """``Σ weights`` over the cells each flight covered: ``(C,)`` float64.
+
+    Args:
+        covered: ``(C, H, W)`` bool, the cells flight ``c`` covered.
+        weights: ``(H, W)`` value of each cell.
+
+    The same sums as ``covered.reshape(C, -1) @ weights.ravel()`` without the ``(C, H·W)``
+    float64 copy of ``covered`` that the product makes (252 MB for 126 flights on 500 × 500).
+    """
+    n_c = covered.shape[0]
+    out = np.empty(n_c, np.float64)
+    _covered_sums(np.ascontiguousarray(covered).reshape(n_c, int(np.prod(covered.shape[1:]))),
+                  np.ascontiguousarray(weights, np.float64).ravel(), out)
+    return out
 
 
 def blank_tile(shape: tuple[int, int], res: float) -> Tile:

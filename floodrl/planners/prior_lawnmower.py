@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -34,8 +35,9 @@ from numpy.typing import NDArray
 
 from floodrl.config import Fleet, PriorLawnmower, Sensor
 from floodrl.planners.base import PriorHook, ReplayPlanner
-from floodrl.planners.flights import fly_controllers
+from floodrl.planners.flights import covered_sums, fly_controllers
 from floodrl.planners.lawnmower import LANE_MARGIN_M, DronePlan, LawnmowerPlan, LawnmowerPlanner
+from floodrl.sim.threads import map_threaded
 
 
 class TunedLawnmower(LawnmowerPlanner):
@@ -115,7 +117,29 @@ class Flights:
 def fly_candidates(cands: Sequence[Candidate], poses: NDArray[np.float64], fleet: Fleet,
                    sensor: Sensor, shape: tuple[int, int], res: float,
                    config: PriorLawnmower) -> Flights:
-    """Fly every candidate from ``poses`` in the simulator on a blank tile (all at once)."""
+    """Fly every candidate from ``poses`` in the simulator on a blank tile.
+
+    The candidates fly in one simulator per core, side by side on threads (the simulator's and
+    the shield's kernels release the GIL); each flight is independent of the others, so the
+    result is the same as flying them all in one simulator.
+    """
+    n_chunks = max(1, min(len(cands), os.cpu_count() or 1))
+    bounds = np.linspace(0, len(cands), n_chunks + 1).round().astype(int)
+    chunks = [list(cands[a:b]) for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
+    parts = map_threaded(lambda chunk: _fly_chunk(chunk, poses, fleet, sensor, shape, res,
+                                                  config), chunks)
+    if len(parts) == 1:
+        return parts[0]
+    return Flights(actions=np.concatenate([f.actions for f in parts]),
+                   covered=np.concatenate([f.covered for f in parts]),
+                   safe=np.concatenate([f.safe for f in parts]),
+                   coverage=np.concatenate([f.coverage for f in parts]))
+
+
+def _fly_chunk(cands: Sequence[Candidate], poses: NDArray[np.float64], fleet: Fleet,
+               sensor: Sensor, shape: tuple[int, int], res: float,
+               config: PriorLawnmower) -> Flights:
+    """:func:`fly_candidates` of ``cands`` in one simulator."""
     h, w = shape
     map_w, map_h = w * res, h * res
     planners = [TunedLawnmower(fleet, sensor, (map_w, map_h), c.turn, c.offset_m, c.strips)
@@ -191,7 +215,7 @@ class PriorLawnmowerPlanner(ReplayPlanner):
             p = np.asarray(prior, np.float64)
             if p.shape != self.shape:
                 raise ValueError(f"prior: expected shape {self.shape}, got {p.shape}")
-            score = fl.covered.reshape(len(self.cands), -1) @ p.ravel()
+            score = covered_sums(fl.covered, p)
             # Coverage breaks ties (a prior of zeros leaves the widest sweep).
             score = score + 1e-9 * fl.coverage
         # The plain Lawnmower (candidate 0) sets the coverage floor of this spawn.

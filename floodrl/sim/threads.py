@@ -10,6 +10,7 @@ results are the same as stepping them one after another.
 from __future__ import annotations
 
 import os
+import threading
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, TypeVar
@@ -17,6 +18,7 @@ from typing import Any, TypeVar
 from numpy.typing import NDArray
 
 _POOL: ThreadPoolExecutor | None = None
+_PREFIX = "env-step"
 T = TypeVar("T")
 R = TypeVar("R")
 
@@ -24,14 +26,19 @@ R = TypeVar("R")
 def _pool() -> ThreadPoolExecutor:
     global _POOL
     if _POOL is None:
-        _POOL = ThreadPoolExecutor(os.cpu_count() or 1, thread_name_prefix="env-step")
+        _POOL = ThreadPoolExecutor(os.cpu_count() or 1, thread_name_prefix=_PREFIX)
     return _POOL
 
 
 def map_threaded(fn: Callable[[T], R], items: Sequence[T]) -> list[R]:
     """``[fn(x) for x in items]``, on one thread per core where there are several items and
-    cores (for ``fn`` that spends its time in GIL-free Numba calls on state of its own)."""
-    if len(items) < 2 or (os.cpu_count() or 1) < 2:
+    cores (for ``fn`` that spends its time in GIL-free Numba calls on state of its own).
+
+    Called from one of the pool's own threads it runs ``fn`` there, one item after another: a
+    worker waiting on work queued behind it could wait forever.
+    """
+    if (len(items) < 2 or (os.cpu_count() or 1) < 2
+            or threading.current_thread().name.startswith(_PREFIX)):
         return [fn(x) for x in items]
     return list(_pool().map(fn, items))
 

@@ -16,6 +16,7 @@ from floodrl.planners.fixed_pattern import (
     entry_turns,
     fit_fixed_pattern,
     fly,
+    rollout_many,
     rotate_poses,
 )
 from floodrl.sim import FleetCoverageEnv, make_tile
@@ -68,6 +69,18 @@ def test_rotated_flight_is_the_rotated_trajectory() -> None:
     a = fly(spawn[None], schedule, physics, (125, 125), 8.0)
     b = fly(rotate_poses(spawn, 1, 1000.0)[None], schedule, physics, (125, 125), 8.0)
     np.testing.assert_allclose(a[..., 2:], b[..., 2:], atol=1e-6)  # border margin, separation
+
+
+def test_flights_in_blocks_on_threads_equal_one_call() -> None:
+    physics = Physics.of(FLEET, SENSOR)
+    rng = np.random.default_rng(2)
+    spawns = np.stack([gaussian_formation(rng, 3, 1000.0, 1000.0, Spawn(formation_edge="south"))
+                       for _ in range(2)])
+    schedules = rng.integers(0, 3, (5, 3, physics.n_decisions))
+    weights = rng.random((125, 125))
+    one = np.zeros((5, 2, 5))
+    rollout_many(spawns, schedules, 125, 125, 8.0, physics, weights, one)
+    np.testing.assert_array_equal(fly(spawns, schedules, physics, (125, 125), 8.0, weights), one)
 
 
 def test_weights_score_mean_discovery(plan_and_tiles: tuple) -> None:

@@ -7,7 +7,13 @@ import pytest
 
 from floodrl.config import Fleet, PriorLawnmower, Sensor
 from floodrl.planners import LawnmowerPlanner
-from floodrl.planners.prior_lawnmower import PriorLawnmowerPlanner, TunedLawnmower, candidates
+from floodrl.planners.prior_lawnmower import (
+    PriorLawnmowerPlanner,
+    TunedLawnmower,
+    _fly_chunk,
+    candidates,
+    fly_candidates,
+)
 from floodrl.sim import FleetCoverageEnv, make_tile
 
 FLEET, SENSOR = Fleet(), Sensor()
@@ -59,6 +65,17 @@ def test_lanes_follow_the_prior_safely_and_keep_coverage() -> None:
     assert np.mean(cov_f) >= np.mean(cov_l) - 0.05
     # Each seed's spawn repeats on every tile: the flights are cached per spawn.
     assert len(fitted._cache) == 5
+
+
+def test_candidates_flown_on_threads_equal_one_simulator() -> None:
+    cands = candidates(3, 192.0, 3)
+    poses = np.array([[300.0, 40.0, 0.5 * np.pi], [500.0, 40.0, 0.5 * np.pi],
+                      [700.0, 40.0, 0.5 * np.pi]])
+    one = _fly_chunk(cands, poses, FLEET, SENSOR, (250, 250), 4.0, CONFIG)
+    split = fly_candidates(cands, poses, FLEET, SENSOR, (250, 250), 4.0, CONFIG)
+    for field in ("actions", "covered", "safe", "coverage"):
+        np.testing.assert_array_equal(getattr(split, field), getattr(one, field))
+    assert len(one.safe) == len(cands) and one.safe.any()
 
 
 def test_batch_and_bad_input() -> None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from floodrl.sim import FleetCoverageEnv, make_tile
-from floodrl.sim.threads import step_each
+from floodrl.sim.threads import map_threaded, step_each
 
 
 def _fly(threaded: bool) -> list[tuple[np.ndarray, np.ndarray, float, bool]]:
@@ -37,3 +37,10 @@ def test_threaded_steps_equal_sequential_ones() -> None:
 
 def test_one_env_or_none_steps_inline() -> None:
     assert step_each([], [], []) == []
+
+
+def test_map_inside_the_pool_runs_inline() -> None:
+    """A worker that maps again gets its answer (it would wait forever on a full pool)."""
+    out = map_threaded(lambda k: sum(map_threaded(lambda j: j * k, list(range(4)))),
+                       list(range(8)))
+    assert out == [6 * k for k in range(8)]
