@@ -30,7 +30,6 @@ margin. From then on it replays it, open loop.
 from __future__ import annotations
 
 import math
-import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -47,7 +46,7 @@ from floodrl.planners.prior_lawnmower import TunedLawnmower, candidates, fly_can
 from floodrl.sim import kernels
 from floodrl.sim.motion import Physics
 from floodrl.sim.spawn import EDGES, gaussian_formation
-from floodrl.sim.threads import map_threaded
+from floodrl.sim.threads import core_blocks, map_threaded
 from floodrl.tile import Tile
 
 # Quarter turns (counter-clockwise) that bring each entry edge onto the canonical south edge.
@@ -162,11 +161,9 @@ def fly(poses0: NDArray[np.float64], schedules: NDArray[np.int64], physics: Phys
     scheds = np.ascontiguousarray(schedules, np.int64)
     # The schedules fly in blocks, one thread per core (the kernel releases the GIL); every
     # rollout is independent, so the results are those of one call.
-    n_blocks = max(1, min(len(scheds), os.cpu_count() or 1))
-    bounds = np.linspace(0, len(scheds), n_blocks + 1).round().astype(int)
-    blocks = [(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
     map_threaded(lambda ab: rollout_many(starts, scheds[ab[0]:ab[1]], h_px, w_px, float(res),
-                                         physics, w, out[ab[0]:ab[1]]), blocks)
+                                         physics, w, out[ab[0]:ab[1]]),
+                 core_blocks(len(scheds)))
     return out
 
 

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import itertools
 import math
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -37,7 +36,7 @@ from floodrl.config import Fleet, PriorLawnmower, Sensor
 from floodrl.planners.base import PriorHook, ReplayPlanner
 from floodrl.planners.flights import covered_sums, fly_controllers
 from floodrl.planners.lawnmower import LANE_MARGIN_M, DronePlan, LawnmowerPlan, LawnmowerPlanner
-from floodrl.sim.threads import map_threaded
+from floodrl.sim.threads import core_blocks, map_threaded
 
 
 class TunedLawnmower(LawnmowerPlanner):
@@ -123,9 +122,7 @@ def fly_candidates(cands: Sequence[Candidate], poses: NDArray[np.float64], fleet
     the shield's kernels release the GIL); each flight is independent of the others, so the
     result is the same as flying them all in one simulator.
     """
-    n_chunks = max(1, min(len(cands), os.cpu_count() or 1))
-    bounds = np.linspace(0, len(cands), n_chunks + 1).round().astype(int)
-    chunks = [list(cands[a:b]) for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
+    chunks = [list(cands[a:b]) for a, b in core_blocks(len(cands))]
     parts = map_threaded(lambda chunk: _fly_chunk(chunk, poses, fleet, sensor, shape, res,
                                                   config), chunks)
     if len(parts) == 1:

@@ -30,6 +30,14 @@ def _pool() -> ThreadPoolExecutor:
     return _POOL
 
 
+def core_blocks(n: int) -> list[tuple[int, int]]:
+    """``[start, stop)`` ranges cutting ``range(n)`` into one contiguous block per core
+    (fewer when ``n`` is smaller; none when it is 0), sizes differing by at most one."""
+    k = max(1, min(n, os.cpu_count() or 1))
+    bounds = [i * n // k for i in range(k + 1)]
+    return [(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
+
+
 def map_threaded(fn: Callable[[T], R], items: Sequence[T]) -> list[R]:
     """``[fn(x) for x in items]``, on one thread per core where there are several items and
     cores (for ``fn`` that spends its time in GIL-free Numba calls on state of its own).

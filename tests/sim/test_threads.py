@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from floodrl.sim import FleetCoverageEnv, make_tile
-from floodrl.sim.threads import map_threaded, step_each
+from floodrl.sim.threads import core_blocks, map_threaded, step_each
 
 
 def _fly(threaded: bool) -> list[tuple[np.ndarray, np.ndarray, float, bool]]:
@@ -44,3 +46,13 @@ def test_map_inside_the_pool_runs_inline() -> None:
     out = map_threaded(lambda k: sum(map_threaded(lambda j: j * k, list(range(4)))),
                        list(range(8)))
     assert out == [6 * k for k in range(8)]
+
+
+def test_core_blocks_cut_the_range_once() -> None:
+    for n in (0, 1, 2, 5, 126):
+        blocks = core_blocks(n)
+        assert [i for a, b in blocks for i in range(a, b)] == list(range(n))
+        assert len(blocks) <= max(1, os.cpu_count() or 1)
+        if blocks:
+            sizes = [b - a for a, b in blocks]
+            assert max(sizes) - min(sizes) <= 1
