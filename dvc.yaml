@@ -221,6 +221,7 @@ stages:
       - floodrl/config.py
       - floodrl/experiment/__init__.py
       - floodrl/experiment/baselines.py
+      - floodrl/experiment/leaf_value.py
       - floodrl/experiment/decomposition.py
       - floodrl/experiment/evaluate.py
       - floodrl/experiment/headline.py
@@ -275,6 +276,7 @@ stages:
       - spawn
       - evaluate
       - baselines
+      - tiles.important_min_damage_px  # greedy_value: which training tiles hold damage
       - train.imitation
     outs:
       - models/baselines
@@ -303,6 +305,7 @@ stages:
       - floodrl/config.py
       - floodrl/experiment/__init__.py
       - floodrl/experiment/baselines.py
+      - floodrl/experiment/leaf_value.py
       - floodrl/experiment/decomposition.py
       - floodrl/experiment/evaluate.py
       - floodrl/experiment/figures.py

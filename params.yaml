@@ -247,3 +247,12 @@ baselines:                       # baselines that know what the agent knows (fit
     escape_straight_m: 200.0
     border_margin_m: 5.0
     separation_margin_m: 10.0
+  greedy_value:                  # greedy_value: the greedy search + a leaf value chosen by training
+                                 #   returns (add greedy_value to methods; ~6 min on 2 cores)
+    scales: [1.0, 3.0, 6.0]      # candidates: scale x ring weights x sector profile, and w = 0;
+    rings: [1.0, 1.0, 1.0, 1.0]  #   value-map mass of the drone's own cells 0-150-300-500-800 m
+    sectors: [[1.0, 1.0, 1.0], [1.0, 1.0, 0.0]]  # (ahead, side, behind) weights per profile
+    tiles: 24                    # successive halving: per round, fresh training tiles with damage,
+    other_tiles: 8               #   without, and episodes per tile (test spawn); the better
+    seeds: 2                     #   half is kept until one candidate is left
+    seed: 0

@@ -114,7 +114,7 @@ Device = Literal["auto", "cpu", "cuda"]
 PriorModel = Literal["hgb", "logistic"]
 Calibration = Literal["isotonic", "none"]
 SplitMode = Literal["stratified", "all_test"]
-BaselineMethod = Literal["fixed_pattern", "prior_lawnmower", "greedy_planner"]
+BaselineMethod = Literal["fixed_pattern", "prior_lawnmower", "greedy_planner", "greedy_value"]
 ProfileSection = Literal["policy", "ppo", "train", "evaluate", "figures"]
 HpoSection = Literal["ppo", "reward"]
 HpoObjective = Literal["discovery", "coverage", "survival_steps"]
@@ -1053,25 +1053,69 @@ class Greedy:
     separation_margin_m: NonNegativeFloat = 10.0
 
 
+@_section("baselines.greedy_value")
+class GreedyValue:
+    """The greedy planner with a value at its search leaves, chosen by its training returns.
+
+    A leaf's value is ``scale`` times the value-map mass of the drone's own cells per distance
+    ring and bearing sector ahead of the plan's last pose, weighted by ``rings`` and by one of
+    ``sectors`` (:func:`floodrl.planners.greedy.leaf_features`). Every ``(scale, sectors)``
+    pair, and the plain planner, is flown on training tiles; successive halving keeps the better
+    half each round on fresh tiles until one is left (:mod:`floodrl.experiment.leaf_value`).
+
+    Attributes:
+        scales: Leaf-value scales tried (> 0).
+        rings: Weight of each distance ring (0-150, 150-300, 300-500, 500-800 m), >= 0.
+        sectors: Sector profiles tried: weights of (ahead, side, behind), >= 0.
+        tiles: Training tiles with damage flown per round.
+        other_tiles: Training tiles without (or with little) damage flown per round.
+        seeds: Episodes per tile per round (test spawn).
+        seed: Draws the tiles and episode seeds.
+    """
+
+    scales: list[PositiveFloat] = field(default_factory=lambda: [1.0, 3.0, 6.0])
+    rings: list[NonNegativeFloat] = field(default_factory=lambda: [1.0, 1.0, 1.0, 1.0])
+    sectors: list[list[NonNegativeFloat]] = field(
+        default_factory=lambda: [[1.0, 1.0, 1.0], [1.0, 1.0, 0.0]])
+    tiles: PositiveInt = 24
+    other_tiles: NonNegativeInt = 8
+    seeds: PositiveInt = 2
+    seed: Int = 0
+
+    @model_validator(mode="after")
+    def _check(self) -> Self:
+        _require(len(self.rings) == 4, "rings",
+                 f"expected 4 ring weights (one per ring), got {len(self.rings)}")
+        _require(all(len(p) == 3 for p in self.sectors), "sectors",
+                 "each profile needs 3 weights (ahead, side, behind)")
+        _require(bool(self.scales) and bool(self.sectors), "scales/sectors",
+                 "needs at least one scale and one sector profile")
+        return self
+
+
 @_section("baselines")
 class Baselines:
     """Baselines fitted on the training tiles (fixed pattern, prior Lawnmower, greedy planner).
 
     Attributes:
-        methods: Which baselines the evaluation flies.
+        methods: Which baselines the evaluation flies (``greedy_value``, which adds minutes of
+            flights on the training tiles, only when listed).
         seed: Seed of the prior model's sampling and of the cross-entropy search.
         prior: The damage prior map.
         fixed_pattern: The open-loop plan search.
         prior_lawnmower: The prior-fitted Lawnmower.
         greedy: The receding-horizon planner.
+        greedy_value: Its leaf value learned from training returns (method ``greedy_value``).
     """
 
-    methods: list[BaselineMethod] = field(default_factory=lambda: list(get_args(BaselineMethod)))
+    methods: list[BaselineMethod] = field(
+        default_factory=lambda: [m for m in get_args(BaselineMethod) if m != "greedy_value"])
     seed: Int = 0
     prior: PriorMap = field(default_factory=PriorMap)
     fixed_pattern: FixedPattern = field(default_factory=FixedPattern)
     prior_lawnmower: PriorLawnmower = field(default_factory=PriorLawnmower)
     greedy: Greedy = field(default_factory=Greedy)
+    greedy_value: GreedyValue = field(default_factory=GreedyValue)
 
 
 @_section("")

@@ -5,13 +5,15 @@ Usage::
     python -m pipeline.study --dvc-exps [NAME ...] [--baseline REV]
     python -m pipeline.study --runs DIR [DIR ...]
                              [--out DIR] [--n-boot N] [--seed S] [--confidence C] [--root DIR]
+                             [--subject METHOD]
 
 ``--dvc-exps`` reads every finished DVC experiment of the repository at ``--root`` (or the named
 ones) from its Git ref: run the seeds first with ``dvc exp run --queue -S train.seed=K`` for each
 ``K`` and ``dvc queue start``. ``--runs`` reads folders that each hold ``reports/eval/
 episodes.csv`` (and ``reports/train/metrics.json``, ``params.yaml`` when present). Both may be
-given together. Writes ``reports/study/`` whole (see :mod:`floodrl.experiment.study`) and prints
-its tables.
+given together. ``--subject`` studies another method than the agent (its pairs then read
+``<subject>-greedy_planner`` …). Writes ``reports/study/`` whole (see
+:mod:`floodrl.experiment.study`) and prints its tables.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from pathlib import Path
 from floodrl import paths
 from floodrl.cli import USER_ERRORS
 from floodrl.experiment.study import (
+    AGENT,
     BOOT_SEED,
     CONFIDENCE,
     N_BOOT,
@@ -53,6 +56,9 @@ def main(argv: list[str] | None = None) -> int:
                         help=f"bootstrap seed (default {BOOT_SEED})")
     parser.add_argument("--confidence", type=float, default=CONFIDENCE,
                         help=f"interval level (default {CONFIDENCE})")
+    parser.add_argument("--subject", default=AGENT,
+                        help=f"the method compared with the others (default {AGENT}; e.g. "
+                        "greedy_value)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("matplotlib").setLevel(logging.WARNING)
@@ -70,7 +76,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.dvc_exps is not None:
             runs += read_dvc_experiments(root, args.dvc_exps, args.baseline)
         out = args.out if args.out is not None else root / paths.STUDY_DIR
-        summary = write_study(runs, out, args.n_boot, args.seed, args.confidence)
+        summary = write_study(runs, out, args.n_boot, args.seed, args.confidence,
+                              subject=args.subject)
     except USER_ERRORS as error:
         print(f"error: {error}", file=sys.stderr)
         return 1

@@ -20,6 +20,7 @@ from floodrl.config import (
     ConfigError,
     Fleet,
     Greedy,
+    GreedyValue,
     Grid,
     Hpo,
     Observation,
@@ -527,9 +528,20 @@ def test_sections_are_frozen_stdlib_dataclasses() -> None:
 def test_constants_follow_the_types() -> None:
     assert SCENARIOS == ("synthetic", "ahr2021", "local")
     assert SPAWNS == ("uniform_sector", "gaussian_formation")
-    assert BASELINE_METHODS == ("fixed_pattern", "prior_lawnmower", "greedy_planner")
+    assert BASELINE_METHODS == ("fixed_pattern", "prior_lawnmower", "greedy_planner",
+                                "greedy_value")
     assert HPO_OBJECTIVES == ("discovery", "coverage", "survival_steps")
-    assert Params().baselines.methods == list(BASELINE_METHODS)
+    # The learned leaf value costs minutes of training flights: only when listed.
+    assert Params().baselines.methods == list(BASELINE_METHODS[:3])
+
+
+def test_greedy_value_rejects_malformed_profiles() -> None:
+    with pytest.raises(ConfigError, match="rings"):
+        GreedyValue(rings=[1.0, 1.0])
+    with pytest.raises(ConfigError, match="sectors"):
+        GreedyValue(sectors=[[1.0, 1.0]])
+    with pytest.raises(ConfigError, match="scales"):
+        GreedyValue(scales=[0.0])
 
 
 # --- params.yaml --------------------------------------------------------------------------------

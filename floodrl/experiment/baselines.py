@@ -8,6 +8,8 @@ Three controllers separate the sources of a method's discovery:
   without search (:mod:`floodrl.planners.prior_lawnmower`);
 * ``greedy_planner`` — receding-horizon search on the prior map updated by the damage channel:
   priors plus on-line search (:mod:`floodrl.planners.greedy`);
+* ``greedy_value`` — the same search with a value at its leaves learned from its own returns on
+  the training tiles: what learning adds to the planner (:mod:`floodrl.experiment.leaf_value`);
 
 and :mod:`floodrl.experiment.replay` adds to every episode row (of any method) the discovery its
 path would have made on the other test tiles and the difference, the *adaptation*.
@@ -44,7 +46,14 @@ import pandas as pd
 from numpy.typing import NDArray
 
 from floodrl.config import Params
-from floodrl.experiment.methods import FIXED_PATTERN, GREEDY, PRIOR_LAWNMOWER, baseline_methods
+from floodrl.experiment.leaf_value import LeafValue, fit_leaf_value
+from floodrl.experiment.methods import (
+    FIXED_PATTERN,
+    GREEDY,
+    GREEDY_VALUE,
+    PRIOR_LAWNMOWER,
+    baseline_methods,
+)
 from floodrl.experiment.prior_channels import fit_prior
 from floodrl.experiment.prior_model import PriorModel
 from floodrl.experiment.replay import add_adaptation
@@ -74,16 +83,25 @@ class BaselineArtifacts:
     Attributes:
         prior: The damage prior (None when no method needs it).
         fixed_plan: The open-loop plan library (None when ``fixed_pattern`` is not run).
+        leaf_value: The greedy planner's learned leaf value (None when ``greedy_value`` is not
+            run).
         report: Fit statistics: prior validation metrics (ROC-AUC, Brier, ECE), the plan's
             training discovery, timings.
     """
 
     prior: PriorModel | None = None
     fixed_plan: FixedPatternPlan | None = None
+    leaf_value: LeafValue | None = None
     report: dict[str, Any] = field(default_factory=dict)
 
+    @property
+    def leaf_weights(self) -> NDArray[np.float64] | None:
+        """The leaf-value weights the ``greedy_value`` planner plans with, or None."""
+        return None if self.leaf_value is None else self.leaf_value.weights
+
     def save(self, folder: Path) -> dict[str, str]:
-        """Write ``prior.skops``, ``fixed_pattern.npz`` and ``baselines.json`` into ``folder``.
+        """Write ``prior.skops``, ``fixed_pattern.npz``, ``leaf_value.json`` and
+        ``baselines.json`` into ``folder``.
 
         Returns:
             Name → path of every file written.
@@ -105,6 +123,8 @@ class BaselineArtifacts:
                                     layout_offset_m=np.float64(layout[1]),
                                     layout_strips=np.asarray(layout[2], np.int64))
             out["fixed_pattern"] = str(folder / "fixed_pattern.npz")
+        if self.leaf_value is not None:
+            out["leaf_value"] = str(self.leaf_value.save(folder / "leaf_value.json"))
         # No trailing newline and NaN kept as NaN, as the file has always been written.
         write_text_atomic(folder / "baselines.json",
                           json.dumps(self.report, indent=2, default=_json_default))
@@ -138,10 +158,12 @@ class BaselineArtifacts:
                                                             z["layout_strips"])))
             except (OSError, KeyError, ValueError) as error:
                 raise ValueError(f"{path}: corrupt fixed-pattern file ({error})") from None
+        leaf_path = folder / "leaf_value.json"
+        leaf = LeafValue.load(leaf_path) if leaf_path.exists() else None
         report: dict[str, Any] = {}
         if (folder / "baselines.json").exists():
             report = json.loads((folder / "baselines.json").read_text())
-        return BaselineArtifacts(prior=prior, fixed_plan=plan, report=report)
+        return BaselineArtifacts(prior=prior, fixed_plan=plan, leaf_value=leaf, report=report)
 
 
 def _json_default(value: Any) -> Any:
@@ -178,9 +200,15 @@ def fit_baselines(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params
     methods = list(cfg.methods if methods is None else methods)
     report: dict[str, Any] = {"methods": methods}
     artifacts = BaselineArtifacts(report=report)
-    if PRIOR_LAWNMOWER in methods or GREEDY in methods:
+    if PRIOR_LAWNMOWER in methods or GREEDY in methods or GREEDY_VALUE in methods:
         artifacts.prior = fit_prior(params, train_tiles, val_tiles) if prior is None else prior
         report["prior"] = dict(artifacts.prior.report)
+    if GREEDY_VALUE in methods:
+        assert artifacts.prior is not None
+        artifacts.leaf_value = fit_leaf_value(train_tiles, artifacts.prior, params,
+                                              params.tiles.important_min_damage_px)
+        report["greedy_value"] = {"candidate": artifacts.leaf_value.candidate,
+                                  "history": artifacts.leaf_value.history}
     if FIXED_PATTERN in methods:
         if params.spawn.test != "gaussian_formation":
             raise ValueError(f"baselines.fixed_pattern: needs spawn.test=gaussian_formation, "

@@ -10,9 +10,10 @@ here:
 * :data:`AGENT` — the trained agent (:func:`agent_method`);
 * :data:`CLONE` — its start, the behaviour clone of ``train.imitation`` (the same loader);
 * :data:`LAWNMOWER` — the boustrophedon sweep of the paper (:func:`lawnmower_factory`);
-* :data:`FIXED_PATTERN`, :data:`PRIOR_LAWNMOWER`, :data:`GREEDY` — the baselines built from the
-  artifacts :func:`floodrl.experiment.baselines.fit_baselines` fits on the training tiles
-  (:func:`baseline_methods`);
+* :data:`FIXED_PATTERN`, :data:`PRIOR_LAWNMOWER`, :data:`GREEDY`, :data:`GREEDY_VALUE` — the
+  baselines built from the artifacts :func:`floodrl.experiment.baselines.fit_baselines` fits on
+  the training tiles (:func:`baseline_methods`; the last is the greedy planner with the leaf
+  value of :mod:`floodrl.experiment.leaf_value`);
 * the imitation teacher of ``train.imitation`` (:func:`imitation_teacher`), the greedy planner.
 
 The prior-based planners see the prior map through :class:`PriorMaps`, which reads only the
@@ -47,6 +48,7 @@ LAWNMOWER = "lawnmower"
 FIXED_PATTERN = "fixed_pattern"
 PRIOR_LAWNMOWER = "prior_lawnmower"
 GREEDY = "greedy_planner"
+GREEDY_VALUE = "greedy_value"  # the greedy planner + a leaf value learned from training returns
 
 
 class FittedBaselines(Protocol):
@@ -64,6 +66,11 @@ class FittedBaselines(Protocol):
     @property
     def fixed_plan(self) -> FixedPatternPlan | None:
         """The open-loop plan library, or None when not fitted."""
+        ...
+
+    @property
+    def leaf_weights(self) -> NDArray[np.float64] | None:
+        """The greedy planner's learned leaf-value weights (as planned with), or None."""
         ...
 
 
@@ -173,13 +180,18 @@ def prior_lawnmower_factory(prior: PriorModel, params: Params) -> MethodFactory:
     return make
 
 
-def greedy_factory(prior: PriorModel, params: Params) -> MethodFactory:
-    """A factory building the receding-horizon greedy planner on ``prior`` (warmed up)."""
-    def make(bank: Sequence[Any]) -> Predictor:
+def greedy_factory(prior: PriorModel, params: Params,
+                   leaf_weights: NDArray[np.floating] | None = None) -> MethodFactory:
+    """A factory building the receding-horizon greedy planner on ``prior`` (warmed up), with
+    ``leaf_weights`` at its search leaves when given
+    (:meth:`floodrl.planners.greedy.Search.with_leaf_value`)."""
+    def make(bank: Sequence[Any]) -> GreedyPlanner:
         w, h, res = _map_size(bank)
         planner = GreedyPlanner(params.fleet, params.sensor, params.observation, (w, h),
                                 params.baselines.greedy, PriorMaps(prior, bank), res,
                                 params.reward.target_min_grade)
+        if leaf_weights is not None:
+            planner.search = planner.search.with_leaf_value(np.asarray(leaf_weights))
         planner.warmup()
         return planner
 
@@ -205,14 +217,19 @@ def baseline_methods(artifacts: FittedBaselines, params: Params,
         if plan is None:
             raise ValueError("baselines: fixed_pattern has no fitted plan (run fit_baselines)")
         out[FIXED_PATTERN] = fixed_pattern_factory(plan, params)
-    for name in (PRIOR_LAWNMOWER, GREEDY):
+    for name in (PRIOR_LAWNMOWER, GREEDY, GREEDY_VALUE):
         if name in methods and artifacts.prior is None:
             raise ValueError(f"baselines: {name} needs the prior model (run fit_baselines)")
+    if GREEDY_VALUE in methods and artifacts.leaf_weights is None:
+        raise ValueError(f"baselines: {GREEDY_VALUE} needs the fitted leaf value (run "
+                         "fit_baselines)")
     prior = artifacts.prior
     if PRIOR_LAWNMOWER in methods and prior is not None:
         out[PRIOR_LAWNMOWER] = prior_lawnmower_factory(prior, params)
     if GREEDY in methods and prior is not None:
         out[GREEDY] = greedy_factory(prior, params)
+    if GREEDY_VALUE in methods and prior is not None:
+        out[GREEDY_VALUE] = greedy_factory(prior, params, artifacts.leaf_weights)
     return out
 
 

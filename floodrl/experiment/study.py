@@ -76,6 +76,12 @@ CLONE = "clone"  # the agent at step 0 (the behaviour clone before RL), flown by
 GREEDY = "greedy_planner"
 LAWNMOWER = "lawnmower"
 PAIRS = ((AGENT, GREEDY), (AGENT, LAWNMOWER), (AGENT, CLONE))
+
+
+def pairs_of(subject: str = AGENT) -> tuple[tuple[str, str], ...]:
+    """The comparisons of a study of method ``subject`` (:data:`PAIRS` for the agent)."""
+    return tuple((subject, other) for _, other in PAIRS)
+
 METRICS = ("discovery", "coverage", "crash_rate", "shield_rate")
 LOWER_IS_BETTER = frozenset({"crash_rate", "shield_rate"})
 N_BOOT = 10_000
@@ -244,7 +250,7 @@ def read_dvc_experiments(root: Path, names: Sequence[str] = (),
     return sorted(runs, key=lambda r: (r.train_seed is None, r.train_seed or 0, r.name))
 
 
-def pool_runs(runs: Sequence[Run]) -> pd.DataFrame:
+def pool_runs(runs: Sequence[Run], subject: str = AGENT) -> pd.DataFrame:
     """The runs' episodes in one table with a ``run`` column, checked for pairing.
 
     Rows are sorted by method, tile and seed within each run (runs keep their order), so no
@@ -254,8 +260,8 @@ def pool_runs(runs: Sequence[Run]) -> pd.DataFrame:
 
     Raises:
         ValueError: Without runs, on duplicate run names, a missing column, a run without
-            ``agent`` episodes, a repeated ``(method, tile, seed)`` in a run, or a tile whose
-            class differs between runs.
+            episodes of ``subject`` (the method studied), a repeated ``(method, tile, seed)``
+            in a run, or a tile whose class differs between runs.
     """
     if not runs:
         raise ValueError("study: no runs given")
@@ -276,8 +282,8 @@ def pool_runs(runs: Sequence[Run]) -> pd.DataFrame:
             frame["shield_rate"] = math.nan
         if "tile_class" not in frame:
             frame["tile_class"] = "all"
-        if AGENT not in set(frame["method"]):
-            raise ValueError(f"run {run.name}: no episodes of method {AGENT!r}")
+        if subject not in set(frame["method"]):
+            raise ValueError(f"run {run.name}: no episodes of method {subject!r}")
         repeated = frame.duplicated(["method", "tile_id", "seed"])
         if repeated.any():
             row = frame[repeated].iloc[0]
@@ -689,10 +695,12 @@ def params_differing(runs: Sequence[Run]) -> list[str]:
     return [k for k in keys if len({json.dumps(f.get(k), sort_keys=True) for f in flats}) > 1]
 
 
-def _methods(pooled: pd.DataFrame) -> list[str]:
-    """The methods present, the compared ones first (agent, clone, greedy, Lawnmower)."""
+def _methods(pooled: pd.DataFrame, subject: str = AGENT) -> list[str]:
+    """The methods present, the compared ones first (the subject, clone, greedy,
+    Lawnmower)."""
     present = {str(m) for m in pooled["method"].unique()}
-    known = [m for m in (AGENT, CLONE, GREEDY, LAWNMOWER) if m in present]
+    known = list(dict.fromkeys(m for m in (subject, AGENT, CLONE, GREEDY, LAWNMOWER)
+                               if m in present))
     return known + sorted(present - set(known))
 
 
@@ -734,8 +742,8 @@ def _cautions(runs: Sequence[Run], pooled: pd.DataFrame, differ: Sequence[str],
 
 
 def study_summary(runs: Sequence[Run], n_boot: int = N_BOOT, seed: int = BOOT_SEED,
-                  confidence: float = CONFIDENCE, pooled: pd.DataFrame | None = None
-                  ) -> dict[str, Any]:
+                  confidence: float = CONFIDENCE, pooled: pd.DataFrame | None = None,
+                  subject: str = AGENT) -> dict[str, Any]:
     """The content of ``reports/study/summary.json`` (fractions in 0..1).
 
     Shape: ``n_seeds``, ``test_tiles_with_damage``, ``methods[<method>][<metric>]`` with
@@ -745,20 +753,23 @@ def study_summary(runs: Sequence[Run], n_boot: int = N_BOOT, seed: int = BOOT_SE
     ``missing_pairs`` names comparisons without data (e.g. no run has ``clone`` episodes);
     ``runs`` and ``bootstrap`` say what was aggregated and how, ``warnings`` what limits the
     evidence (few seeds or tiles, shared seeds, differing params, agent = clone).
+    ``subject`` is the method compared (default the agent; ``paired`` keys then read
+    ``<subject>-<other>``).
 
     Raises:
         ValueError: As :func:`pool_runs`.
     """
-    pooled = pool_runs(runs) if pooled is None else pooled
-    agent = pooled[pooled["method"] == AGENT]
+    pooled = pool_runs(runs, subject) if pooled is None else pooled
+    agent = pooled[pooled["method"] == subject]
     damaged = agent.loc[np.isfinite(agent["discovery"].to_numpy(np.float64)), "tile_id"]
-    present = _methods(pooled)
+    present = _methods(pooled, subject)
     differ = params_differing(runs)
     cautions = _cautions(runs, pooled, differ, int(damaged.nunique()))
     for caution in cautions:
         log.warning("%s", caution)
     memo: _Memo = {}
     summary: dict[str, Any] = {
+        "subject": subject,
         "n_seeds": len(runs),
         "test_tiles_with_damage": int(damaged.nunique()),
         "test_tiles": int(agent["tile_id"].nunique()),
@@ -775,7 +786,7 @@ def study_summary(runs: Sequence[Run], n_boot: int = N_BOOT, seed: int = BOOT_SE
         "paired": {},
         "missing_pairs": {},
     }
-    for method, other in PAIRS:
+    for method, other in pairs_of(subject):
         key = f"{method}-{other}"
         if other not in present:
             summary["missing_pairs"][key] = f"no run has episodes of method {other!r}"
@@ -799,7 +810,7 @@ def per_tile_table(pooled: pd.DataFrame) -> pd.DataFrame:
 
 
 def per_tile_paired(pooled: pd.DataFrame, n_boot: int = N_BOOT, seed: int = BOOT_SEED,
-                    confidence: float = CONFIDENCE) -> pd.DataFrame:
+                    confidence: float = CONFIDENCE, subject: str = AGENT) -> pd.DataFrame:
     """Per comparison, metric and tile: the paired mean difference with a bootstrap interval.
 
     On one tile, runs and episode seeds are crossed (every run flies the same spawns), so a
@@ -810,8 +821,8 @@ def per_tile_paired(pooled: pd.DataFrame, n_boot: int = N_BOOT, seed: int = BOOT
         n_episodes``.
     """
     rows = []
-    present = _methods(pooled)
-    for method, other in PAIRS:
+    present = _methods(pooled, subject)
+    for method, other in pairs_of(subject):
         if other not in present:
             continue
         pairs = paired_frame(pooled, method, other)
@@ -883,8 +894,7 @@ def _tile_intervals(values: NDArray[np.float64], n_boot: int, seed: int, confide
 # --------------------------------------------------------------------------- figures and text
 
 
-_PAIR_COLORS = {"agent-greedy_planner": "tab:green", "agent-lawnmower": "tab:red",
-                "agent-clone": "tab:purple"}
+_PAIR_COLORS = {GREEDY: "tab:green", LAWNMOWER: "tab:red", CLONE: "tab:purple"}
 
 
 def paired_tiles_figure(tiles: pd.DataFrame, summary: Mapping[str, Any],
@@ -898,7 +908,7 @@ def paired_tiles_figure(tiles: pd.DataFrame, summary: Mapping[str, Any],
         sub = tiles[(tiles["pair"] == pair) & (tiles["metric"] == metric)]
         sub = sub.sort_values("mean", ignore_index=True)
         stat = summary["paired"][pair][metric]
-        color = _PAIR_COLORS.get(pair, "tab:blue")
+        color = _PAIR_COLORS.get(pair.split("-", 1)[1], "tab:blue")
         pos = np.arange(len(sub))
         if stat["mean"] is not None and np.isfinite(stat["mean"]):
             low, high = (100 * np.nan_to_num(c) for c in stat["ci95"])
@@ -918,17 +928,18 @@ def paired_tiles_figure(tiles: pd.DataFrame, summary: Mapping[str, Any],
     return fig
 
 
-def profile_figure(pooled: pd.DataFrame, metric: str = "discovery") -> Figure:
+def profile_figure(pooled: pd.DataFrame, metric: str = "discovery",
+                   subject: str = AGENT) -> Figure:
     """Performance profile: the share of run × tile cells with a score above ``τ``, per method."""
     fig = Figure(figsize=(5.0, 3.6), layout="constrained")
     ax = fig.subplots()
     taus = np.linspace(0.0, 1.0, 201)
-    for method in _methods(pooled):
+    for method in _methods(pooled, subject):
         cells = method_grid(pooled, method, metric).values
         cells = cells[np.isfinite(cells)]
         if cells.size:
             ax.plot(100 * taus, (cells[None, :] > taus[:, None]).mean(axis=1), label=method,
-                    lw=1.8 if method == AGENT else 1.0)
+                    lw=1.8 if method == subject else 1.0)
     ax.set_xlabel(f"{metric} τ (%)")
     ax.set_ylabel(f"share of run × tile cells with {metric} > τ")
     ax.legend(fontsize=8)
@@ -959,7 +970,8 @@ def summary_markdown(summary: Mapping[str, Any]) -> str:
                      f"{_pct(stats['crash_rate']['mean'])} | "
                      f"{_pct(stats['shield_rate']['mean'])} |")
     lines += ["", "| paired | metric | mean difference [95 % CI] (points) | t over tiles | "
-              "IQM difference | P(agent better) [95 % CI] |", "|---|---|---|---|---|---|"]
+              f"IQM difference | P({summary.get('subject', AGENT)} better) [95 % CI] |",
+              "|---|---|---|---|---|---|"]
     for pair, stats in summary["paired"].items():
         for metric, s in stats.items():
             poi = s["prob_improvement"]
@@ -975,20 +987,20 @@ def summary_markdown(summary: Mapping[str, Any]) -> str:
 
 def write_study(runs: Sequence[Run], out_dir: Path, n_boot: int = N_BOOT,
                 seed: int = BOOT_SEED, confidence: float = CONFIDENCE,
-                dpi: int = 120) -> dict[str, Any]:
+                dpi: int = 120, subject: str = AGENT) -> dict[str, Any]:
     """Aggregate ``runs`` and write the study folder atomically (replaced whole).
 
     Writes ``summary.json`` (:func:`study_summary`), ``per_tile.csv``
     (:func:`per_tile_table`), ``per_tile_paired.csv`` (:func:`per_tile_paired`),
     ``summary.md`` (:func:`summary_markdown`), ``paired_tiles.png`` and
-    ``profile_discovery.png``.
+    ``profile_discovery.png``; ``subject`` is the method compared with the others.
 
     Returns:
         The summary.
     """
-    pooled = pool_runs(runs)
-    summary = study_summary(runs, n_boot, seed, confidence, pooled=pooled)
-    tiles = per_tile_paired(pooled, n_boot, seed, confidence)
+    pooled = pool_runs(runs, subject)
+    summary = study_summary(runs, n_boot, seed, confidence, pooled=pooled, subject=subject)
+    tiles = per_tile_paired(pooled, n_boot, seed, confidence, subject)
     with atomic_dir(Path(out_dir)) as tmp:
         write_json_atomic(tmp / "summary.json", summary)
         write_csv_atomic(per_tile_table(pooled), tmp / "per_tile.csv")
@@ -996,5 +1008,5 @@ def write_study(runs: Sequence[Run], out_dir: Path, n_boot: int = N_BOOT,
         write_text_atomic(tmp / "summary.md", summary_markdown(summary))
         if summary["paired"]:
             paired_tiles_figure(tiles, summary).savefig(tmp / "paired_tiles.png", dpi=dpi)
-        profile_figure(pooled).savefig(tmp / "profile_discovery.png", dpi=dpi)
+        profile_figure(pooled, subject=subject).savefig(tmp / "profile_discovery.png", dpi=dpi)
     return summary

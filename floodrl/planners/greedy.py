@@ -29,6 +29,14 @@ value of a ``lookahead_m`` corridor ahead of the last pose. The ``beam`` best se
 subtracts the value swept twice by a pair. Plans are tried best first; the first that is
 *safe* is flown.
 
+Leaf value (off unless weights are set, :meth:`Search.with_leaf_value`). A sequence's score may
+also count what the rest of the mission can reach from its last pose: ``w · φ``, where ``φ``
+sums the value map over the drone's *own* cells (those nearer to it than to any other drone
+now, on blocks of ``leaf_factor`` planning cells) in distance rings (:data:`LEAF_RINGS_M`)
+and bearing sectors (ahead, side, behind) from that pose, counting only cells within the
+distance the time left can fly (:func:`leaf_features`). The weights are learned from training
+returns (:mod:`floodrl.experiment.leaf_value`).
+
 Safety (never an action that crashes within the horizon, and never a state without a way out).
 A joint plan is safe when every pose of every drone, at every physics step of the horizon, keeps
 ``border_margin_m`` inside the map and every pair keeps ``min_separation_m +
@@ -69,6 +77,11 @@ from floodrl.sim.motion import (
 )
 
 _N_ESC = 5  # straight-0 left/right, straight-M left/right, the previous plan's own escape
+# Leaf value features: value of the drone's own unswept cells in distance rings (edges in
+# metres from the leaf pose) x bearing sectors (ahead |b| < 45 deg, side < 112.5, behind).
+LEAF_RINGS_M = (0.0, 150.0, 300.0, 500.0, 800.0)
+LEAF_SECTORS = 3
+LEAF_FEATURES = (len(LEAF_RINGS_M) - 1) * LEAF_SECTORS
 
 
 class Search(NamedTuple):
@@ -80,6 +93,10 @@ class Search(NamedTuple):
         sep_margin, border_margin: Safety margins, metres.
         look_m, look_w: Look-ahead corridor length (m) and weight.
         esc_straight_dec: Decisions flown straight by the second kind of escape.
+        leaf_w: ``(LEAF_FEATURES,)`` leaf-value weights (all zero = none), expected damaged
+            pixels per unit of :func:`leaf_features`.
+        leaf_edges: Distance ring edges of the leaf features, metres.
+        leaf_factor: Planning cells per side of a leaf-feature block.
     """
 
     depth: int
@@ -89,6 +106,9 @@ class Search(NamedTuple):
     look_m: float
     look_w: float
     esc_straight_dec: int
+    leaf_w: NDArray[np.float64]
+    leaf_edges: NDArray[np.float64]
+    leaf_factor: int
 
     @staticmethod
     def of(config: Greedy, physics: Physics) -> Search:
@@ -99,7 +119,19 @@ class Search(NamedTuple):
                       look_m=float(config.lookahead_m), look_w=float(config.lookahead_weight),
                       esc_straight_dec=escape_decisions(config.escape_straight_m,
                                                         physics.speed * physics.dt,
-                                                        physics.action_repeat))
+                                                        physics.action_repeat),
+                      leaf_w=np.zeros(LEAF_FEATURES, np.float64),
+                      leaf_edges=np.asarray(LEAF_RINGS_M, np.float64),
+                      leaf_factor=4)
+
+    def with_leaf_value(self, weights: NDArray[np.floating]) -> Search:
+        """These settings with the leaf value ``weights`` (``(LEAF_FEATURES,)``, see
+        :func:`leaf_features`); all zero = no leaf value."""
+        w = np.ascontiguousarray(weights, np.float64).reshape(-1)
+        if w.shape != (LEAF_FEATURES,) or not np.isfinite(w).all():
+            raise ValueError(f"leaf value: expected {LEAF_FEATURES} finite weights, got "
+                             f"shape {w.shape}")
+        return self._replace(leaf_w=w)
 
 
 # ---- value map --------------------------------------------------------------------------------
@@ -252,6 +284,68 @@ def _corridor(value: NDArray[np.float64], mark: NDArray[np.int64], mark_id: int,
 
 
 @njit(cache=True, nogil=True)
+def _coarse_owned(value: NDArray[np.float64], poses: NDArray[np.float64], res: float,
+                  factor: int) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """``(Hk, Wk)`` block sums of ``value`` over ``factor x factor`` planning cells, and the
+    drone each block belongs to: the one nearest its centre now (so drones do not all count
+    the same far value)."""
+    h, w = value.shape
+    hk = (h + factor - 1) // factor
+    wk = (w + factor - 1) // factor
+    coarse = np.zeros((hk, wk), np.float64)
+    for r in range(h):
+        for c in range(w):
+            coarse[r // factor, c // factor] += value[r, c]
+    own = np.zeros((hk, wk), np.int64)
+    map_h = h * res
+    cell = res * factor
+    for r in range(hk):
+        cy = map_h - (r + 0.5) * cell
+        for c in range(wk):
+            cx = (c + 0.5) * cell
+            best = 1e300
+            for d in range(poses.shape[0]):
+                dd = (poses[d, 0] - cx) ** 2 + (poses[d, 1] - cy) ** 2
+                if dd < best:
+                    best = dd
+                    own[r, c] = d
+    return coarse, own
+
+
+@njit(cache=True, nogil=True)
+def leaf_features(coarse: NDArray[np.float64], own: NDArray[np.int64], drone: int, x: float,
+                  y: float, th: float, reach_m: float, cell_m: float, map_h: float,
+                  edges: NDArray[np.float64], out: NDArray[np.float64]) -> None:
+    """Fill ``out`` (``(rings · LEAF_SECTORS,)``) with the value of ``drone``'s coarse blocks
+    (side ``cell_m`` metres) per distance ring and bearing sector from the leaf pose ``(x, y,
+    th)``, counting only blocks within ``reach_m`` metres (what the time left can reach)."""
+    out[:] = 0.0
+    n_ring = edges.shape[0] - 1
+    hk, wk = coarse.shape
+    top = min(edges[n_ring], reach_m)
+    for r in range(hk):
+        cy = map_h - (r + 0.5) * cell_m
+        for c in range(wk):
+            v = coarse[r, c]
+            if v == 0.0 or own[r, c] != drone:
+                continue
+            dx = (c + 0.5) * cell_m - x
+            dy = cy - y
+            dist = math.sqrt(dx * dx + dy * dy)
+            if dist >= top:
+                continue
+            k = 0
+            while k < n_ring - 1 and dist >= edges[k + 1]:
+                k += 1
+            b = abs(math.atan2(dy, dx) - th)
+            b = b % (2.0 * math.pi)
+            if b > math.pi:
+                b = 2.0 * math.pi - b
+            sec = 0 if b < 0.25 * math.pi else (1 if b < 0.625 * math.pi else 2)
+            out[k * LEAF_SECTORS + sec] += v
+
+
+@njit(cache=True, nogil=True)
 def plan_step(poses: NDArray[np.float64], value: NDArray[np.float64], res: float, map_w: float,
               map_h: float, physics: Physics, steps_left: int, search: Search,
               tail: NDArray[np.int64], tail_esc: NDArray[np.int64], has_tail: bool,
@@ -306,6 +400,12 @@ def plan_step(poses: NDArray[np.float64], value: NDArray[np.float64], res: float
         for j in range(depth - 1, -1, -1):
             seq_act[q, j] = rem % 3
             rem //= 3
+    use_leaf = need_escape and np.any(search.leaf_w != 0.0)
+    lf = search.leaf_factor
+    coarse, own = _coarse_owned(value, poses, res, lf) if use_leaf else (
+        np.zeros((1, 1), np.float64), np.zeros((1, 1), np.int64))
+    phi = np.zeros(search.leaf_w.shape[0], np.float64)
+    reach = (steps_left - hor) * step
     mid = mark_base
     for d in range(n_dr):
         for q in range(n_seq):
@@ -328,6 +428,11 @@ def plan_step(poses: NDArray[np.float64], value: NDArray[np.float64], res: float
             if need_escape:
                 total += search.look_w * _corridor(value, mark, mid, x, y, th, half_m,
                                                    search.look_m, res)
+            if use_leaf:
+                leaf_features(coarse, own, d, x, y, th, reach, res * lf, hc * res,
+                              search.leaf_edges, phi)
+                for k in range(phi.shape[0]):
+                    total += search.leaf_w[k] * phi[k]
             val[d, q] = total
             feas[d, q] = ok
             ncell[d, q] = nc

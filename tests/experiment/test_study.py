@@ -31,6 +31,7 @@ from floodrl.experiment.study import (
     study_summary,
     weighted_iqm,
     weighted_mean,
+    write_study,
 )
 from pipeline.study import main
 
@@ -253,6 +254,24 @@ def test_runs_without_clone_episodes_give_no_agent_clone_pair() -> None:
     assert "agent-clone" not in summary["paired"]
     assert "clone" in summary["missing_pairs"]["agent-clone"]
     assert set(summary["paired"]) == {"agent-greedy_planner", "agent-lawnmower"}
+
+
+def test_another_method_can_be_the_subject(tmp_path: Path) -> None:
+    """A study of the planner with the learned leaf value: its runs need no agent, its pairs
+    read ``greedy_value-<other>`` and equal the agent study of the same numbers."""
+    runs = _runs(2, methods=("agent", "greedy_planner", "lawnmower"))
+    renamed = [Run(r.name, r.source, r.episodes.replace({"method": {"agent": "greedy_value"}}),
+                   r.train_metrics, r.params) for r in runs]
+    summary = write_study(renamed, tmp_path / "study", n_boot=200, subject="greedy_value")
+    assert summary["subject"] == "greedy_value"
+    assert set(summary["paired"]) == {"greedy_value-greedy_planner", "greedy_value-lawnmower"}
+    assert "greedy_value-clone" in summary["missing_pairs"]
+    plain = study_summary(runs, n_boot=200)
+    assert (summary["paired"]["greedy_value-greedy_planner"]["discovery"]
+            == plain["paired"]["agent-greedy_planner"]["discovery"])
+    assert (tmp_path / "study" / "paired_tiles.png").is_file()
+    with pytest.raises(ValueError, match="greedy_value"):
+        study_summary(runs, n_boot=200, subject="greedy_value")
 
 
 def test_bad_tables_are_refused_in_one_line() -> None:

@@ -9,7 +9,15 @@ import pytest
 
 from floodrl.config import Fleet, Greedy, Observation, Sensor
 from floodrl.planners import LawnmowerPlanner
-from floodrl.planners.greedy import GreedyPlanner, Search, plan_step
+from floodrl.planners.greedy import (
+    LEAF_FEATURES,
+    LEAF_RINGS_M,
+    LEAF_SECTORS,
+    GreedyPlanner,
+    Search,
+    leaf_features,
+    plan_step,
+)
 from floodrl.sim import FleetCoverageEnv, make_tile
 from floodrl.sim.motion import Physics
 
@@ -170,3 +178,65 @@ def test_threads_decide_the_batch_as_one_thread_does() -> None:
         flown[threads] = steps
         assert planner.status_counts.sum() == 36  # every decision counted once
     assert all(np.array_equal(a, b) for a, b in zip(flown[1], flown[3], strict=True))
+
+
+# ---- leaf value -------------------------------------------------------------------------------
+def test_leaf_features_bin_own_value_by_ring_and_sector_within_reach() -> None:
+    """Hand-placed blocks on a 2 km map: each lands in the ring and sector its distance and
+    bearing from the leaf give; blocks of the other drone and beyond reach count nothing."""
+    cell = 32.0
+    coarse = np.zeros((64, 64))
+    own = np.zeros((64, 64), np.int64)
+    map_h = 64 * cell
+
+    def put(dx: float, dy: float, v: float, owner: int = 0) -> None:
+        # The block whose centre lies at (leaf + (dx, dy)), the leaf at a block centre.
+        c = int((1024.0 + 16.0 + dx) // cell)
+        r = int((map_h - (1024.0 + 16.0 + dy)) // cell)
+        coarse[r, c] += v
+        own[r, c] = owner
+
+    put(64.0, 0.0, 1.0)           # 64 m ahead (east): ring 0, ahead
+    put(0.0, 200.0, 2.0)          # 200 m to the left: ring 1, side
+    put(-400.0, 0.0, 4.0)         # 400 m behind: ring 2, behind
+    put(0.0, -600.0, 8.0)         # 600 m to the right: ring 3, side
+    put(160.0, 160.0, 16.0, 1)    # another drone's block: not counted
+    out = np.zeros(LEAF_FEATURES)
+    leaf_features(coarse, own, 0, 1040.0, 1040.0, 0.0, 1e9, cell, map_h,
+                  np.asarray(LEAF_RINGS_M), out)
+    want = np.zeros(LEAF_FEATURES)
+    want[0 * LEAF_SECTORS + 0] = 1.0
+    want[1 * LEAF_SECTORS + 1] = 2.0
+    want[2 * LEAF_SECTORS + 2] = 4.0
+    want[3 * LEAF_SECTORS + 1] = 8.0
+    np.testing.assert_allclose(out, want)
+    # What the time left cannot reach is worth nothing at the leaf.
+    leaf_features(coarse, own, 0, 1040.0, 1040.0, 0.0, 250.0, cell, map_h,
+                  np.asarray(LEAF_RINGS_M), out)
+    np.testing.assert_allclose(out, want * (np.arange(LEAF_FEATURES) < 2 * LEAF_SECTORS))
+
+
+def test_leaf_value_turns_the_search_towards_value_beyond_its_horizon() -> None:
+    """Value only 350 m to the left of the northern drone, outside a 4-decision horizon and its
+    corridor: the plain planner has nothing to choose by; with a leaf value that falls with
+    distance it turns that drone left, towards the value; zero weights plan exactly like the
+    plain planner."""
+    value = np.zeros((125, 125))
+    value[5:15, 45:55] = 10.0  # around (400 m, 920 m); the drones fly east
+    poses = np.array([[400.0, 270.0, 0.0], [400.0, 420.0, 0.0], [400.0, 570.0, 0.0]])
+    cfg = Greedy()
+    search = Search.of(cfg, PHYSICS)._replace(esc_straight_dec=10)
+
+    def plan(s: Search) -> np.ndarray:
+        return plan_step(poses, value, 8.0, MAP, MAP, PHYSICS, 200, s,
+                         np.ones((3, cfg.depth), np.int64), np.zeros((3, 2), np.int64), False,
+                         np.zeros(value.shape, np.int64), 1)[0]
+
+    plain = plan(search)
+    np.testing.assert_array_equal(plan(search.with_leaf_value(np.zeros(LEAF_FEATURES))), plain)
+    falling = np.repeat([4.0, 2.0, 1.0, 0.5], LEAF_SECTORS)
+    leafy = plan(search.with_leaf_value(falling))
+    # The drone nearest the value (the northern one) turns left (action 0) towards it.
+    assert leafy[2] == 0 and plain[2] != 0, (plain, leafy)
+    with pytest.raises(ValueError, match="leaf value"):
+        search.with_leaf_value(np.ones(3))
