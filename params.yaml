@@ -256,3 +256,5 @@ baselines:                       # baselines that know what the agent knows (fit
     other_tiles: 8               #   without, and episodes per tile (test spawn); the better
     seeds: 2                     #   half is kept until one candidate is left
     seed: 0
+    prior_holdout: 0.0           # > 0: rank on this share of the training tiles, flown on a prior
+                                 #   refitted on the rest (unseen tiles, as on test)

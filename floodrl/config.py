@@ -1071,6 +1071,10 @@ class GreedyValue:
         other_tiles: Training tiles without (or with little) damage flown per round.
         seeds: Episodes per tile per round (test spawn).
         seed: Draws the tiles and episode seeds.
+        prior_holdout: Share of the training tiles kept out of a prior refitted on the rest for
+            the halving, which then flies only the held-out tiles: the candidates are ranked on
+            a prior map that has not seen the tiles, as on test (0 = fly the given prior on all
+            training tiles).
     """
 
     scales: list[PositiveFloat] = field(default_factory=lambda: [1.0, 3.0, 6.0])
@@ -1081,6 +1085,7 @@ class GreedyValue:
     other_tiles: NonNegativeInt = 8
     seeds: PositiveInt = 2
     seed: Int = 0
+    prior_holdout: Annotated[Float, Field(ge=0, lt=1)] = 0.0
 
     @model_validator(mode="after")
     def _check(self) -> Self:

@@ -206,7 +206,7 @@ def fit_baselines(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params
     if GREEDY_VALUE in methods:
         assert artifacts.prior is not None
         artifacts.leaf_value = fit_leaf_value(train_tiles, artifacts.prior, params,
-                                              params.tiles.important_min_damage_px)
+                                              params.tiles.important_min_damage_px, val_tiles)
         report["greedy_value"] = {"candidate": artifacts.leaf_value.candidate,
                                   "history": artifacts.leaf_value.history}
     if FIXED_PATTERN in methods:

@@ -16,6 +16,12 @@ after each decision on ``φ`` was tried first: it fitted (R² 0.5) but planned w
 plain planner on validation (89.6 % against 93.1 % discovery), since it valued what lies within
 the horizon again.
 
+The prior map is fitted on the training tiles, so on them it is better than on unseen tiles;
+ranked there, candidates that steer to far prior mass win (in the 5-seed study every seed
+chose a leaf value that found 1 to 3.6 points more than the plain planner on training tiles,
+and 0.9 points less on test). ``prior_holdout`` ranks them instead on tiles a prior refitted
+on the other training tiles has not seen.
+
 The damage of the training tiles enters only through the returns that rank the candidates;
 what the planner reads when it flies is its value map alone.
 
@@ -41,7 +47,7 @@ from numpy.typing import NDArray
 
 from floodrl.config import GreedyValue, Params
 from floodrl.experiment.methods import greedy_factory
-from floodrl.experiment.prior_channels import attach_prior
+from floodrl.experiment.prior_channels import attach_prior, fit_prior
 from floodrl.experiment.prior_model import PriorModel
 from floodrl.experiment.rollout import MethodFactory, run_episodes
 from floodrl.io import write_text_atomic
@@ -120,24 +126,39 @@ def damage_pixels(tile: Tile, min_grade: int) -> int:
 
 
 def fit_leaf_value(train_tiles: Sequence[Tile], prior: PriorModel, params: Params,
-                   min_damage_px: int = 1) -> LeafValue:
+                   min_damage_px: int = 1, val_tiles: Sequence[Tile] = ()) -> LeafValue:
     """Choose the leaf value on the training tiles by successive halving (module docstring).
+
+    With ``baselines.greedy_value.prior_holdout`` > 0 that share of the training tiles is drawn
+    out, a prior is refitted on the others (:func:`~floodrl.experiment.prior_channels.
+    fit_prior`) and the halving flies the drawn-out tiles on it: ranked on tiles their prior has
+    not seen, as the test tiles are. ``prior`` is then not used.
 
     Args:
         train_tiles: The training split (a lazy store is fine: tiles are read as drawn).
         prior: The damage prior the planner flies on (fitted on these tiles).
-        params: All parameters (environment sections, ``baselines.greedy`` and
-            ``baselines.greedy_value``).
+        params: All parameters (environment sections, ``baselines.greedy``, ``baselines.prior``
+            and ``baselines.greedy_value``).
         min_damage_px: Damage pixels that make a tile one "with damage".
+        val_tiles: Only score a refitted prior (its report).
 
     Raises:
-        ValueError: Without training tiles.
+        ValueError: Without training tiles, or with too few to hold some out.
     """
     if not train_tiles:
         raise ValueError("baselines.greedy_value: no training tiles")
     cfg: GreedyValue = params.baselines.greedy_value
     min_grade = int(params.reward.target_min_grade)
     rng = np.random.default_rng(cfg.seed)
+    if cfg.prior_holdout > 0:
+        order = rng.permutation(len(train_tiles))
+        n_out = int(round(cfg.prior_holdout * len(train_tiles)))
+        if not 0 < n_out < len(train_tiles):
+            raise ValueError(f"baselines.greedy_value.prior_holdout: {cfg.prior_holdout} of "
+                             f"{len(train_tiles)} training tiles leaves none to hold out or "
+                             "none to fit the prior on")
+        prior = fit_prior(params, [train_tiles[int(i)] for i in order[n_out:]], val_tiles)
+        train_tiles = [train_tiles[int(i)] for i in np.sort(order[:n_out])]
     counts = np.array([damage_pixels(t, min_grade) for t in train_tiles])
     damaged = np.flatnonzero(counts >= max(1, int(min_damage_px)))
     others = np.flatnonzero(counts < max(1, int(min_damage_px)))

@@ -122,3 +122,30 @@ def test_the_leaf_value_planner_reads_no_damage_the_camera_has_not_seen() -> Non
             obs, *_ = env.step(action)
         flown.append(np.array(actions))
     np.testing.assert_array_equal(flown[0], flown[1])
+
+
+@pytest.mark.slow
+def test_prior_holdout_ranks_on_tiles_the_refitted_prior_has_not_seen(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """With ``prior_holdout`` the halving refits the prior on the other tiles and flies only the
+    held-out ones; too few tiles to split is a one-line error."""
+    from floodrl.experiment import leaf_value
+
+    train = [make_tile("village", seed=s) for s in range(4)]
+    fitted_on: list[list[str]] = []
+    real = leaf_value.fit_prior
+
+    def spy(params: Params, tiles: list, val: list) -> object:
+        fitted_on.append([t.tile_id for t in tiles])
+        return real(params, tiles, val)
+
+    monkeypatch.setattr(leaf_value, "fit_prior", spy)
+    cfg = dataclasses.replace(SMALL, prior_holdout=0.5)
+    params = dataclasses.replace(PARAMS, baselines=dataclasses.replace(PARAMS.baselines,
+                                                                       greedy_value=cfg))
+    value = fit_leaf_value(train, None, params)  # type: ignore[arg-type]
+    (kept,) = fitted_on
+    assert len(kept) == 2
+    assert value.history[0]["tiles"] == 2  # the two held out, none of the prior's
+    with pytest.raises(ValueError, match="prior_holdout"):
+        fit_leaf_value(train[:1], None, params)  # type: ignore[arg-type]
