@@ -160,16 +160,15 @@ def fit_leaf_value(train_tiles: Sequence[Tile], prior: PriorModel, params: Param
         prior = fit_prior(params, [train_tiles[int(i)] for i in order[n_out:]], val_tiles)
         train_tiles = [train_tiles[int(i)] for i in np.sort(order[:n_out])]
     counts = np.array([damage_pixels(t, min_grade) for t in train_tiles])
-    damaged = np.flatnonzero(counts >= max(1, int(min_damage_px)))
-    others = np.flatnonzero(counts < max(1, int(min_damage_px)))
+    threshold = max(1, int(min_damage_px))
+    damaged, others = np.flatnonzero(counts >= threshold), np.flatnonzero(counts < threshold)
     cands = candidate_weights(cfg)
     alive = list(cands)
     sums = dict.fromkeys(cands, 0.0)
     counted = dict.fromkeys(cands, 0)
     history: list[dict[str, Any]] = []
     fresh_d, fresh_o = rng.permutation(damaged), rng.permutation(others)
-    round_no = 0
-    while True:
+    while len(alive) > 1:  # the plain planner and at least one weighting
         started = time.perf_counter()
         # Fresh tiles each round while they last, then drawn again.
         nd, no = min(int(cfg.tiles), len(damaged)), min(int(cfg.other_tiles), len(others))
@@ -194,18 +193,13 @@ def fit_leaf_value(train_tiles: Sequence[Tile], prior: PriorModel, params: Param
         means = {n: sums[n] / counted[n] if counted[n] else -math.inf for n in alive}
         # Ties keep the earlier candidate (the plain planner first).
         ranked = sorted(alive, key=lambda n: -means[n])
-        history.append({"round": round_no, "tiles": int(len(tiles)),
+        history.append({"round": len(history), "tiles": int(len(tiles)),
                         "episodes": int(len(rows)),
                         "mean_discovery": {n: round(means[n], 5) for n in ranked},
                         "seconds": round(time.perf_counter() - started, 1)})
         log.info("leaf value, round %d: best %s (training discovery %.3f of %d candidates)",
-                 round_no, ranked[0], means[ranked[0]], len(alive))
-        round_no += 1
-        if len(alive) == 1 or not counted[ranked[0]]:
-            alive = ranked[:1]
-            break
-        alive = ranked[:max(1, (len(alive) + 1) // 2)]
-        if len(alive) == 1:
-            break
+                 len(history) - 1, ranked[0], means[ranked[0]], len(alive))
+        # Without any damaged episode there is nothing to rank by: keep the first.
+        alive = ranked[:(len(alive) + 1) // 2] if counted[ranked[0]] else ranked[:1]
     best = alive[0]
     return LeafValue(weights=cands[best], candidate=best, history=history)
