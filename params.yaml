@@ -154,6 +154,8 @@ train:
   grpo_epochs: 3                 #   in its group; clipped surrogate + grpo_kl * KL(clone || policy)
   grpo_lr: 0.0001                #   at grpo_lr; each iteration validated (0 = none)
   grpo_kl: 0.05
+  critic_blocks: 0               # > 0: a privileged critic (training only) that also reads the time left
+                                 #   and a B x B map of coverage and undiscovered targets; 0 = SB3's
   torch_threads: 0               # 0 = one per core (OpenMP waits passively, see floodrl.experiment)
   tile_cache: 64                 # training tiles held in memory at once (~5 MB each), read from the store as drawn
   device: auto                   # auto (CUDA when present) | cpu | cuda

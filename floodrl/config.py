@@ -688,6 +688,12 @@ class Train:
         critic_warmup_steps: PPO decisions during which only the value head learns (the
             policy and the shared feature extractor frozen), so that the first updates of a
             cloned policy do not follow the advantages of an untrained critic.
+        critic_blocks: 0 = the value head reads the actor's features (SB3's). ``B`` > 0 = a
+            privileged critic (:class:`floodrl.policy.PrivilegedValueHead`) that also reads the
+            mission time left and, per block of a ``B × B`` grid over the map, the uncovered
+            share and the undiscovered targets (from the hidden damage layer: only the value
+            reads it, and the agent flies without it); the mission's horizon then ends an
+            episode without the time-limit bootstrap, since this critic knows the time left.
         torch_threads: Threads torch may use; 0 = one per CPU core.
         tile_cache: Training tiles the train stage holds in memory at once (read from the
             store when an episode draws one, the least recently used dropped; each costs
@@ -734,6 +740,7 @@ class Train:
     grpo_kl: NonNegativeFloat = 0.05
     min_val_gain: Fraction = 0.0
     critic_warmup_steps: NonNegativeInt = 0
+    critic_blocks: Annotated[Int, Field(ge=0, le=64)] = 0
     torch_threads: NonNegativeInt = 0
     tile_cache: PositiveInt = 64
     device: Device = "auto"

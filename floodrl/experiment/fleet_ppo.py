@@ -42,7 +42,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.utils import obs_as_tensor
 from stable_baselines3.common.vec_env import VecEnv
 
-from floodrl.policy import LateFusionExtractor
+from floodrl.policy import FleetPolicy, LateFusionExtractor, critic_state_dim
 
 
 class FleetPPO(PPO):
@@ -61,11 +61,16 @@ class FleetPPO(PPO):
         if not isinstance(extractor, LateFusionExtractor):
             return
         assert self.rollout_buffer_class is not None  # set by SB3's set-up
+        space = extractor.input_space()
+        blocks = self.critic_blocks
+        if blocks:
+            space = spaces.Dict({**space.spaces, "critic": spaces.Box(
+                0.0, 1.0, (critic_state_dim(blocks),), np.float32)})
         # SB3's buffer over the full-size space was only allocated with np.zeros (pages never
         # touched), so replacing it costs no resident memory.
         self.rollout_buffer = self.rollout_buffer_class(
             self.n_steps,
-            extractor.input_space(),
+            space,
             self.action_space,
             device=self.device,
             gamma=self.gamma,
@@ -73,6 +78,29 @@ class FleetPPO(PPO):
             n_envs=self.n_envs,
             **self.rollout_buffer_kwargs,
         )
+
+    @property
+    def critic_blocks(self) -> int:
+        """``B`` of the policy's privileged critic (:class:`~floodrl.policy.FleetPolicy`), 0
+        without one."""
+        return int(getattr(self.policy, "critic_blocks", 0)) if isinstance(
+            self.policy, FleetPolicy) else 0
+
+    def critic_state(self, env: VecEnv) -> np.ndarray:
+        """``(E, critic_state_dim(B))`` privileged critic input of the training env's current
+        state, from its simulator (:meth:`~floodrl.sim.vec_env.BatchedFleetVecEnv.
+        critic_state`, under any ``VecEnvWrapper`` such as ``VecNormalize``).
+
+        Raises:
+            ValueError: If no wrapped env has ``critic_state``.
+        """
+        inner: Any = env
+        while not hasattr(inner, "critic_state") and hasattr(inner, "venv"):
+            inner = inner.venv
+        if not hasattr(inner, "critic_state"):
+            raise ValueError("FleetPPO: a privileged critic trains only on a "
+                             "BatchedFleetVecEnv (critic_state)")
+        return np.asarray(inner.critic_state(self.critic_blocks), np.float32)
 
     def policy_input(self, observation: dict[str, np.ndarray]) -> dict[str, th.Tensor]:
         """A batch of environment observations as the policy's network reads them.
@@ -114,11 +142,17 @@ class FleetPPO(PPO):
         if self.use_sde:
             self.policy.reset_noise(env.num_envs)
         callback.on_rollout_start()
+        # A privileged critic reads the simulator's state beside each observation; the state
+        # is the env's own, so a resumed run recomputes it from the restored episodes.
+        blocks = self.critic_blocks
+        critic = self.critic_state(env) if blocks else None
         while n_steps < n_rollout_steps:
             if self.use_sde and self.sde_sample_freq > 0 and n_steps % self.sde_sample_freq == 0:
                 self.policy.reset_noise(env.num_envs)
             with th.inference_mode():
                 obs_tensor = self.policy_input(self._last_obs)  # type: ignore[arg-type]
+                if critic is not None:
+                    obs_tensor["critic"] = th.as_tensor(critic, device=self.device)
                 actions, values, log_probs = self.policy(obs_tensor)
             actions = actions.cpu().numpy()
             clipped_actions = actions
@@ -137,7 +171,12 @@ class FleetPPO(PPO):
             n_steps += 1
             if isinstance(self.action_space, spaces.Discrete):
                 actions = actions.reshape(-1, 1)
-            self.bootstrap_truncated(rewards, dones, infos)
+            if critic is None:
+                self.bootstrap_truncated(rewards, dones, infos)
+            else:
+                # The privileged critic knows the time left: the mission's horizon is the end
+                # of the task, not a cut to bootstrap over (Pardo et al. 2018).
+                critic = self.critic_state(env)
             stored = {key: value.cpu().numpy() for key, value in obs_tensor.items()}
             rollout_buffer.add(stored, actions, rewards,  # type: ignore[arg-type]
                                self._last_episode_starts, values,  # type: ignore[arg-type]
@@ -145,8 +184,10 @@ class FleetPPO(PPO):
             self._last_obs = new_obs  # type: ignore[assignment]
             self._last_episode_starts = dones
         with th.inference_mode():
-            values = self.policy.predict_values(
-                self.policy_input(new_obs))  # type: ignore[arg-type]
+            last = self.policy_input(new_obs)  # type: ignore[arg-type]
+            if critic is not None:
+                last["critic"] = th.as_tensor(critic, device=self.device)
+            values = self.policy.predict_values(last)  # type: ignore[arg-type]
         rollout_buffer.compute_returns_and_advantage(last_values=values, dones=dones)
         callback.update_locals(locals())
         callback.on_rollout_end()

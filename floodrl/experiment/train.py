@@ -299,7 +299,8 @@ def train_agent(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params: 
         if hp.pop("lr_schedule") == "linear":
             hp["learning_rate"] = LinearSchedule(params.ppo.learning_rate)
         model = FleetPPO(FleetPolicy, venv, seed=cfg.seed, device=device, verbose=0,
-                         policy_kwargs=policy_kwargs(params.policy.arch), **hp)
+                         policy_kwargs=policy_kwargs(params.policy.arch, cfg.critic_blocks),
+                         **hp)
         resumed_from = 0
         state = new_state(fp, cfg.eval_every_steps, cfg.checkpoint_every_steps)
         if cfg.imitation != "none":

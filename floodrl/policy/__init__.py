@@ -11,13 +11,15 @@ from floodrl.policy.extractors import (
     FleetPolicy,
     LateFusionExtractor,
     LateFusionSpec,
+    PrivilegedValueHead,
+    critic_state_dim,
 )
 
 __all__ = ["FAST_SPEC", "PAPER_SPEC", "SPECS", "FleetPolicy", "LateFusionExtractor",
-           "LateFusionSpec", "policy_kwargs"]
+           "LateFusionSpec", "PrivilegedValueHead", "critic_state_dim", "policy_kwargs"]
 
 
-def policy_kwargs(arch: str) -> dict[str, Any]:
+def policy_kwargs(arch: str, critic_blocks: int = 0) -> dict[str, Any]:
     """``policy_kwargs`` for :class:`FleetPolicy` (or SB3's ``MultiInputPolicy``) with a
     late-fusion extractor.
 
@@ -28,6 +30,8 @@ def policy_kwargs(arch: str) -> dict[str, Any]:
 
     Args:
         arch: ``"paper"`` or ``"fast"``.
+        critic_blocks: 0, or ``B`` for :class:`FleetPolicy`'s privileged critic (a key only
+            then, so other models' kwargs are as before).
 
     Raises:
         ValueError: On an unknown architecture.
@@ -35,7 +39,7 @@ def policy_kwargs(arch: str) -> dict[str, Any]:
     if arch not in SPECS:
         raise ValueError(f"policy.arch: unknown architecture {arch!r}; expected one of "
                          f"{', '.join(SPECS)}")
-    return {
+    kwargs: dict[str, Any] = {
         "features_extractor_class": LateFusionExtractor,
         # The spec itself, not its name, so a saved model rebuilds its own network even after
         # the named presets change.
@@ -44,3 +48,6 @@ def policy_kwargs(arch: str) -> dict[str, Any]:
         "share_features_extractor": True,
         "normalize_images": False,
     }
+    if critic_blocks:
+        kwargs["critic_blocks"] = int(critic_blocks)
+    return kwargs

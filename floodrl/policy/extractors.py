@@ -285,6 +285,37 @@ def _check_space(space: gym.Space) -> tuple[gym.spaces.Box, gym.spaces.Box]:
     return image, vector
 
 
+def critic_state_dim(blocks: int) -> int:
+    """Size of the privileged critic's extra input for ``blocks × blocks`` map blocks: the
+    mission time left, then the uncovered share and the uncovered targets of every block
+    (:meth:`floodrl.sim.env.FleetSimulator.critic_state`)."""
+    return 1 + 2 * blocks * blocks
+
+
+class PrivilegedValueHead(nn.Module):
+    """The value head of a privileged critic: the fleet features plus what only training knows.
+
+    ``value = w · [latent, g(critic_state, vector)] + b``, where ``g`` is a two-layer ReLU MLP
+    over the critic's extra input (mission time left, per-block coverage and undiscovered
+    targets) and the observation's kinematic vector, so it can relate the blocks to the drones.
+
+    Args:
+        latent_dim: Size of the fleet features the heads read.
+        extra_dim: Size of the critic state plus the vector (``critic_state_dim(B) + 4·N``).
+        hidden: Width of ``g``'s layers.
+    """
+
+    def __init__(self, latent_dim: int, extra_dim: int, hidden: int = 128) -> None:
+        super().__init__()
+        self.extra = nn.Sequential(nn.Linear(extra_dim, hidden), nn.ReLU(),
+                                   nn.Linear(hidden, hidden), nn.ReLU())
+        self.out = nn.Linear(latent_dim + hidden, 1)
+
+    def forward(self, latent: th.Tensor, extra: th.Tensor) -> th.Tensor:
+        """``(B, 1)`` values from ``(B, latent_dim)`` features and ``(B, extra_dim)`` inputs."""
+        return self.out(th.cat([latent, self.extra(extra)], dim=1))
+
+
 class FleetPolicy(MultiInputActorCriticPolicy):
     """SB3's ``MultiInputActorCriticPolicy`` that hands the raw observation to the extractor,
     with an optional safety shield on the actions it samples.
@@ -300,16 +331,67 @@ class FleetPolicy(MultiInputActorCriticPolicy):
             their log-probabilities, so PPO learns from what was flown instead of from
             proposals a shield silently replaced. Not saved with the model; ``predict`` (test
             time) leaves actions unshielded, for the environment's own shield.
+        critic_blocks: 0, or ``B`` for a **privileged critic**: the value head is a
+            :class:`PrivilegedValueHead` that also reads ``obs["critic"]`` ``(batch,
+            critic_state_dim(B))`` (mission time left, per-block coverage and undiscovered
+            targets of the whole map, which the training loop takes from the simulator). Only
+            the value reads it: actions, their probabilities and ``predict`` need only the
+            observation, so the agent flies without it.
     """
 
     action_shield: Any = None
+
+    def __init__(self, *args: Any, critic_blocks: int = 0, **kwargs: Any) -> None:
+        if critic_blocks < 0:
+            raise ValueError(f"FleetPolicy: critic_blocks={critic_blocks} must be >= 0")
+        self.critic_blocks = int(critic_blocks)  # read by _build, which the parent calls
+        super().__init__(*args, **kwargs)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data["critic_blocks"] = self.critic_blocks
+        return data
+
+    def _build(self, lr_schedule: Any) -> None:
+        """SB3's networks; with ``critic_blocks`` the value head replaced by a
+        :class:`PrivilegedValueHead` (made on a forked generator, so the rest of the run draws
+        the same random numbers as without it), and the optimiser over all parameters."""
+        super()._build(lr_schedule)
+        if not self.critic_blocks:
+            return
+        vector = self.observation_space["vector"]  # type: ignore[index]
+        extra = critic_state_dim(self.critic_blocks) + int(vector.shape[0])
+        with th.random.fork_rng(devices=[]):
+            self.value_net = PrivilegedValueHead(  # type: ignore[assignment]
+                self.mlp_extractor.latent_dim_vf, extra)
+        self.optimizer = self.optimizer_class(  # type: ignore[call-arg]
+            self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
+
+    def _value(self, latent_vf: th.Tensor, obs: dict[str, th.Tensor]) -> th.Tensor:
+        if not self.critic_blocks:
+            return self.value_net(latent_vf)
+        if "critic" not in obs:
+            raise ValueError("FleetPolicy: a privileged critic's values need obs['critic'] "
+                             "(the simulator's critic_state); acting does not")
+        extra = th.cat([obs["critic"].float(), obs["vector"].float()], dim=1)
+        return self.value_net(latent_vf, extra)
+
+    def evaluate_actions(self, obs: dict[str, th.Tensor],  # type: ignore[override]
+                         actions: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor | None]:
+        """SB3's values, log-probabilities and entropy of ``actions``; values through
+        :class:`PrivilegedValueHead` with ``critic_blocks``."""
+        features = self.extract_features(obs)
+        latent_pi, latent_vf = self.mlp_extractor(features)
+        distribution = self._get_action_dist_from_latent(latent_pi)
+        log_prob = distribution.log_prob(actions)
+        return self._value(latent_vf, obs), log_prob, distribution.entropy()
 
     def forward(self, obs: dict[str, th.Tensor],  # type: ignore[override]
                 deterministic: bool = False) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         """Actions, values and log-probabilities of a batch; shielded when a shield is set."""
         features = self.extract_features(obs)
         latent_pi, latent_vf = self.mlp_extractor(features)
-        values = self.value_net(latent_vf)
+        values = self._value(latent_vf, obs)
         distribution = self._get_action_dist_from_latent(latent_pi)
         actions = distribution.get_actions(deterministic=deterministic)
         if self.action_shield is not None:
@@ -332,4 +414,4 @@ class FleetPolicy(MultiInputActorCriticPolicy):
     def predict_values(self, obs: dict[str, th.Tensor]) -> th.Tensor:  # type: ignore[override]
         """Value estimates, through the same raw-observation path as the actor."""
         latent_vf = self.mlp_extractor.forward_critic(self.extract_features(obs))
-        return self.value_net(latent_vf)
+        return self._value(latent_vf, obs)

@@ -423,6 +423,27 @@ class FleetSimulator:
         v[:, :, 2] = np.sin(p[:, :, 2])
         v[:, :, 3] = np.cos(p[:, :, 2])
 
+    def critic_state(self, envs: NDArray[np.int64], blocks: int) -> NDArray[np.float32]:
+        """What a privileged critic reads of ``envs`` beside the observation (never the policy).
+
+        Args:
+            envs: ``(M,)`` env indices.
+            blocks: ``B``: the map is described in ``B × B`` blocks.
+
+        Returns:
+            ``(M, 1 + 2·B²)`` float32: the share of the mission's time left (1 at the start, 0
+            at the horizon), then per block the uncovered share of its cells and its uncovered
+            target cells, ``log1p(count) / 8`` (:func:`floodrl.sim.kernels.critic_blocks`;
+            drawn from the hidden damage layer, so for a critic that never flies).
+        """
+        out = np.empty((len(envs), 1 + 2 * blocks * blocks), np.float32)
+        out[:, 0] = 1.0 - self.t_phys[envs] / float(self.physics.n_phys)
+        maps = np.empty((len(envs), 2, blocks, blocks), np.float32)
+        kernels.critic_blocks(self.cov, self.targets, self.env_slot, self.env_k,
+                              np.asarray(envs, np.int64), maps)
+        out[:, 1:] = maps.reshape(len(envs), -1)
+        return out
+
     def empty_obs(self, n: int) -> dict[str, NDArray[Any]]:
         """Uninitialised observation buffers for ``n`` envs."""
         p = self.crop_px

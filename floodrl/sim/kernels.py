@@ -563,6 +563,61 @@ def step_render_batch(fa: FleetArrays, actions: NDArray[np.int64], physics: Phys
         _render_env(e, e, fa.poses, fa.cov, fa.env_tile, fa.env_k, crops, out)
 
 
+@njit(cache=True, nogil=True)
+def critic_blocks(cov: NDArray[np.uint8], targets: NDArray[np.uint8],
+                  env_slot: NDArray[np.int64], env_k: NDArray[np.int64],
+                  envs: NDArray[np.int64], out: NDArray[np.float32]) -> None:
+    """Per block of the map, what is left to find: the privileged critic's map input.
+
+    The map of each env is cut into ``B × B`` blocks (``B = out.shape[2]``; block ``(i, j)``
+    holds the cells of rows ``r`` with ``r·B // H = i`` and columns ``c·B // W = j``, row 0 the
+    north edge). Written per env ``m`` of ``envs``: ``out[m, 0]`` the uncovered share of each
+    block's cells (0..1), ``out[m, 1]`` its uncovered target cells, damaged counting 1 and
+    destroyed 1.5 (their reward weights' ratio by default), as ``log1p(count) / 8`` (a full
+    125 m block of 2 m cells is about 1.0).
+
+    Args:
+        cov: ``(E, H, W)`` uint8 coverage grids (0 = not yet seen), each in its env's frame.
+        targets: ``(T, H, W)`` uint8 target codes per stored tile (:func:`target_codes`).
+        env_slot: ``(E,)`` int64 stored tile of each env in ``targets``.
+        env_k: ``(E,)`` int64 dihedral variant each env plays (:func:`dihedral_map`).
+        envs: ``(M,)`` int64 envs to describe.
+        out: ``(M, 2, B, B)`` float32, overwritten.
+    """
+    h, w = cov.shape[1], cov.shape[2]
+    b = out.shape[2]
+    cells = np.zeros((b, b), np.float64)
+    uncovered = np.zeros((b, b), np.float64)
+    left = np.zeros((b, b), np.float64)
+    col_block = np.empty(w, np.int64)
+    for c in range(w):
+        col_block[c] = c * b // w
+    for r in range(h):
+        for c in range(w):
+            cells[r * b // h, col_block[c]] += 1.0
+    for m in range(envs.shape[0]):
+        e = envs[m]
+        a0, ar, ac, b0, br, bc = dihedral_map(env_k[e], h - 1)
+        tgt = targets[env_slot[e]]
+        grid = cov[e]
+        uncovered[:] = 0.0
+        left[:] = 0.0
+        for r in range(h):
+            i = r * b // h
+            row = grid[r]
+            for c in range(w):
+                if row[c] == 0:
+                    j = col_block[c]
+                    uncovered[i, j] += 1.0
+                    t = tgt[a0 + ar * r + ac * c, b0 + br * r + bc * c]
+                    if t & (TARGET_DAMAGED | TARGET_DESTROYED):
+                        left[i, j] += 1.0 if t & TARGET_DAMAGED else 1.5
+        for i in range(b):
+            for j in range(b):
+                out[m, 0, i, j] = uncovered[i, j] / max(cells[i, j], 1.0)
+                out[m, 1, i, j] = math.log1p(left[i, j]) / 8.0
+
+
 def target_codes(flood: NDArray[np.uint8], damage: NDArray[np.uint8],
                  min_grade: int) -> NDArray[np.uint8]:
     """Per-cell target bits: ``TARGET_FLOOD`` where flooded, ``TARGET_DAMAGED`` for damage grades

@@ -217,6 +217,12 @@ class BatchedFleetVecEnv(VecEnv):
         self._started = True
 
     # ---- extras -------------------------------------------------------------------------------
+    def critic_state(self, blocks: int) -> NDArray[np.float32]:
+        """``(n_envs, 1 + 2·B²)`` float32 privileged critic input of every copy's current state
+        (after auto-resets: that of the observation :meth:`step_wait` returned), see
+        :meth:`FleetSimulator.critic_state`."""
+        return self.sim.critic_state(self.sim.all_envs, blocks)
+
     def trajectory(self, index: int) -> NDArray[np.float32]:
         """``(n_physics_steps + 1, N, 3)`` poses of copy ``index``'s current episode."""
         return self.sim.trajectory(index)

@@ -144,3 +144,47 @@ def test_agents_of_either_class_load_and_act_alike(tmp_path: Path,
         np.testing.assert_array_equal(loaded.predict(batch, deterministic=True)[0],
                                       new.predict(batch, deterministic=True)[0])
     assert resumed.rollout_buffer.observations["image"].shape[-1] == 32  # type: ignore[attr-defined]
+
+
+def test_a_privileged_critic_reads_the_simulator_and_does_not_bootstrap(
+        base_tiles: list[Any], monkeypatch: pytest.MonkeyPatch) -> None:
+    params = params_for(False)
+    venv = VecNormalize(make_training_env(base_tiles, params, 0), norm_obs=False, gamma=0.97)
+    th.set_num_threads(1)
+    model = FleetPPO(FleetPolicy, venv, seed=7, device="cpu", verbose=0, n_steps=32,
+                     batch_size=64, n_epochs=1, policy_kwargs=policy_kwargs("fast", 3))
+    plain = FleetPPO(FleetPolicy, venv, seed=7, device="cpu", verbose=0, n_steps=32,
+                     batch_size=64, n_epochs=1, policy_kwargs=policy_kwargs("fast"))
+    # The actor starts as without the privileged head (made on a forked generator).
+    actor = [k for k in plain.policy.state_dict() if not k.startswith("value_net")]
+    assert all(th.equal(plain.policy.state_dict()[k], model.policy.state_dict()[k])
+               for k in actor)
+    model._last_obs = venv.reset()  # type: ignore[assignment]
+    model._last_episode_starts = np.ones(4, bool)
+    first = model.critic_state(venv)
+    assert first.shape == (4, 1 + 2 * 9) and np.all(first[:, 0] == 1.0)  # all time left
+    calls: list[int] = []
+    monkeypatch.setattr(FleetPPO, "bootstrap_truncated", lambda *a: calls.append(1))
+    seen = Rollouts()
+    model.learn(32 * 4, callback=seen, reset_num_timesteps=False)  # from the reset above
+    assert seen.truncated > 0 and not calls  # the horizon ends the task: nothing bootstrapped
+    # The update flattened the buffer env by env: (envs, steps, values).
+    stored = model.rollout_buffer.observations["critic"].reshape(  # type: ignore[attr-defined]
+        4, 32, 19)
+    np.testing.assert_array_equal(stored[:, 0], first)
+    # Time runs down within an episode and restarts with the next one.
+    time_left = stored[0, :, 0]
+    assert time_left[1] < time_left[0] and (np.diff(time_left) > 0).any()
+    # Only the value reads obs["critic"]: the action distribution ignores it.
+    obs = model.policy_input({k: v[:2] for k, v in venv.reset().items()})
+    actions = th.tensor([[0, 1, 2], [2, 2, 0]])
+    with th.no_grad():
+        out = [model.policy.evaluate_actions({**obs, "critic": c}, actions)
+               for c in (th.zeros(2, 19), th.ones(2, 19))]
+        greedy = [model.policy({**obs, "critic": c}, deterministic=True)[0]
+                  for c in (th.zeros(2, 19), th.ones(2, 19))]
+    (v0, logp0, ent0), (v1, logp1, ent1) = out
+    assert th.equal(logp0, logp1) and th.equal(ent0, ent1) and th.equal(*greedy)
+    assert not th.equal(v0, v1)
+    with pytest.raises(ValueError, match="obs\\['critic'\\]"):
+        model.policy.predict_values(obs)

@@ -337,3 +337,30 @@ def test_training_inputs_attach_the_prior_when_a_tile_is_read(tmp_path: Path) ->
     assert expected.prior is not None and lazy[1].prior is not None
     np.testing.assert_array_equal(lazy[1].prior, expected.prior)
     assert val_tiles[0].prior is not None and lazy.cache == 2
+
+
+@pytest.mark.slow
+def test_a_privileged_critic_resumes_exactly_and_flies_without_its_input(
+        tmp_path: Path, tiles: tuple[list, list]) -> None:  # type: ignore[type-arg]
+    params = tiny_params(critic_blocks=4)
+    whole = tmp_path / "whole"
+    train_agent(*tiles, params, whole / "agent.zip", whole / "ckpt")
+
+    def kill(row: dict[str, float]) -> None:
+        raise _Killed
+
+    cut = tmp_path / "cut"
+    with pytest.raises(_Killed):
+        train_agent(*tiles, params, cut / "agent.zip", cut / "ckpt", on_validation=kill)
+    assert train_agent(*tiles, params, cut / "agent.zip", cut / "ckpt").resumed_from == 128
+    # The critic's input is the simulator's state, which the checkpoint restores: the resumed
+    # run learns what the uninterrupted one learned.
+    env = probe(params, tiles[1])
+    a, b = (load_agent(d / "ckpt" / MODEL_FILE, env).policy.state_dict() for d in (whole, cut))
+    assert "value_net.extra.0.weight" in a
+    assert all(th.equal(a[k], b[k]) for k in a)
+    # The agent acts on the observation alone.
+    agent = load_agent(whole / "agent.zip", env)
+    obs, _ = env.reset(seed=1)
+    action, _ = agent.predict(obs, deterministic=True)
+    assert np.shape(action) == (params.fleet.n_drones,)

@@ -109,3 +109,41 @@ def test_target_codes() -> None:
     damage = np.array([[0, 1, 2, 3, 3]], np.uint8)
     assert kernels.target_codes(flood, damage, 1).tolist() == [[1, 2, 2, 4, 5]]
     assert kernels.target_codes(flood, damage, 2).tolist() == [[1, 0, 2, 4, 5]]
+
+
+def _blocks_by_hand(cov: np.ndarray, tgt: np.ndarray, blocks: int) -> np.ndarray:
+    """``critic_blocks`` of one env in NumPy: ``tgt`` already in the env's frame."""
+    h, w = cov.shape
+    rows = np.arange(h) * blocks // h
+    cols = np.arange(w) * blocks // w
+    out = np.zeros((2, blocks, blocks))
+    free = cov == 0
+    weight = np.where(tgt & kernels.TARGET_DAMAGED, 1.0,
+                      np.where(tgt & kernels.TARGET_DESTROYED, 1.5, 0.0)) * free
+    for i in range(blocks):
+        for j in range(blocks):
+            cell = (rows[:, None] == i) & (cols[None, :] == j)
+            out[0, i, j] = free[cell].mean()
+            out[1, i, j] = math.log1p(weight[cell].sum()) / 8.0
+    return out
+
+
+def test_critic_blocks_by_hand_in_every_variant() -> None:
+    from floodrl.tile import turn_view
+
+    rng = np.random.default_rng(5)
+    side, blocks = 30, 4  # 30 / 4 is not whole: blocks of 7 and 8 cells
+    damage = rng.choice(np.array([0, 1, 2, 3], np.uint8), size=(side, side), p=[.7, .1, .1, .1])
+    stored = kernels.target_codes(rng.integers(0, 2, (side, side)).astype(np.uint8), damage, 1)
+    targets = stored[None]
+    cov = (rng.random((8, side, side)) < 0.4).astype(np.uint8) * kernels.COVERED
+    env_k = np.arange(8, dtype=np.int64)
+    out = np.empty((8, 2, blocks, blocks), np.float32)
+    kernels.critic_blocks(cov, targets, np.zeros(8, np.int64), env_k, np.arange(8), out)
+    for k in range(8):
+        expected = _blocks_by_hand(cov[k], turn_view(stored, k), blocks)
+        np.testing.assert_allclose(out[k], expected, rtol=1e-6, err_msg=f"variant {k}")
+    # Covering everything leaves nothing to find.
+    kernels.critic_blocks(np.full_like(cov, kernels.COVERED), targets, np.zeros(8, np.int64),
+                          env_k, np.arange(8), out)
+    assert not out.any()
