@@ -92,6 +92,8 @@ observation:
                                  #   flood extent over 800 m, damage grades only inside the footprint
   context_window_m: 2400.0       # not in the paper (null = none): 2 more channels per drone, the
                                  #   damage prior (fitted on the train tiles) and coverage over 2.4 km
+  revealed_damage: false         # not in the paper: the flood/damage channel also shows the damage
+                                 #   grades of cells already covered (a memory of what the sensor saw)
 spawn:
   train: uniform_sector
   test: gaussian_formation

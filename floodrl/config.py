@@ -501,12 +501,17 @@ class Observation:
             tile's static layers (``Tile.prior``) over the layer window, and the prior and the
             coverage history over this window, so damage-prone areas beyond the crops can be
             seen.
+        revealed_damage: The flood/damage channel also shows the damage grades of the cells the
+            fleet has already covered, outside the current footprint (False: flood only there,
+            the paper): a memory of what the sensor revealed, as the greedy planner keeps one.
+            Damage still reaches the policy only through the footprint as it flew.
     """
 
     crop_px: Annotated[Int, Field(ge=8)] = 96
     coverage_window_m: PositiveFloat = 500.0
     layer_window_m: PositiveFloat | None = None
     context_window_m: PositiveFloat | None = None
+    revealed_damage: Bool = False
 
     @property
     def channels_per_drone(self) -> int:

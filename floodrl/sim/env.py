@@ -243,7 +243,7 @@ class FleetSimulator:
                                           self.crash, self.env_k)
         self.crops = kernels.CropSpec(self.layers, self.context, self.layer_step_m,
                                       self.cov_step_m, self.context_step_m, self.physics.half_m,
-                                      self.res)
+                                      self.res, bool(observation.revealed_damage))
         self._weights = np.array([reward.pixel, reward.flood, reward.damaged, reward.destroyed])
         self.overrides = np.zeros(e, np.int64)
         self.shield: SafetyShield | None = None

@@ -266,6 +266,8 @@ class CropSpec(NamedTuple):
         half_m: Half the camera footprint, metres: crop pixels farther ahead, behind or aside
             take the flood-only layer in the flood/damage channel (:func:`footprint_crop_range`).
         res: Cell size of the grids, metres.
+        revealed: The flood/damage channel also shows the damage grades of the cells already
+            covered, outside the footprint (``observation.revealed_damage``).
     """
 
     layers: NDArray[np.uint8]
@@ -275,6 +277,7 @@ class CropSpec(NamedTuple):
     context_step_m: float
     half_m: float
     res: float
+    revealed: bool = False
 
 
 @njit(cache=True, nogil=True)
@@ -434,7 +437,11 @@ def _crop_row(frame: tuple[float, float, float, float, float, float], i: int, h_
 @njit(cache=True, nogil=True)
 def _crop_layers(lay: NDArray[np.uint8], frame: tuple[float, float, float, float, float, float],
                  o0: NDArray[np.uint8], o1: NDArray[np.uint8], o2: NDArray[np.uint8],
-                 lo: int, hi: int, m: Map) -> None:
+                 lo: int, hi: int, m: Map, cov: NDArray[np.uint8], revealed: bool) -> None:
+    """Nearest-neighbour crops of the DEM, infrastructure and flood/damage layers; the
+    flood/damage channel carries damage grades inside the footprint (crop rows and columns
+    ``lo..hi``) and, with ``revealed``, in every cell the fleet has covered (``cov`` != 0, the
+    env's frame), else flood only."""
     drj, dcj = frame[4], frame[5]
     a0, ar, ac, b0, br, bc = m
     h_px, w_px = lay.shape[0], lay.shape[1]
@@ -454,7 +461,8 @@ def _crop_layers(lay: NDArray[np.uint8], frame: tuple[float, float, float, float
             sc = b0 + br * r + bc * cc
             o0[i, j] = lay[sr, sc, 0]
             o1[i, j] = lay[sr, sc, 1]
-            o2[i, j] = lay[sr, sc, 2] if k0 <= j <= k1 else lay[sr, sc, 3]
+            shown = k0 <= j <= k1 or (revealed and cov[r, cc] != 0)
+            o2[i, j] = lay[sr, sc, 2] if shown else lay[sr, sc, 3]
         for j in range(j1 + 1, p):
             o0[i, j] = 0
             o1[i, j] = 0
@@ -505,7 +513,8 @@ def _render_env(e: int, m: int, poses: NDArray[np.float64], cov: NDArray[np.uint
         s = math.sin(poses[e, d, 2])
         k = per * d
         frame = _crop_frame(x, y, c, s, layer_step_m, res, map_h, p)
-        _crop_layers(lay, frame, out[m, k], out[m, k + 1], out[m, k + 2], lo, hi, turn)
+        _crop_layers(lay, frame, out[m, k], out[m, k + 1], out[m, k + 2], lo, hi, turn, grid,
+                     crops.revealed)
         frame = _crop_frame(x, y, c, s, crops.cov_step_m, res, map_h, p)
         _crop_plane(grid, frame, out[m, k + 3], COVERED, IDENTITY)
         if context_step_m > 0.0:

@@ -295,6 +295,34 @@ def test_wide_layer_window_hides_damage_outside_the_footprint() -> None:
     _raises_one_line("layer_window_m", lambda: Observation(layer_window_m=0.0))
 
 
+def test_revealed_damage_shows_covered_cells_only() -> None:
+    # All destroyed and flooded; one drone flies straight east for 10 decisions.
+    tile = make_tile("empty", seed=0)
+    tile = dataclasses.replace(tile, damage=np.full(tile.shape, 3, np.uint8),
+                               flood=np.ones(tile.shape, np.uint8))
+    start = {"poses": np.array([[300.0, 500.0, 0.0]])}
+
+    def fly(tile: Tile, revealed: bool) -> tuple[np.ndarray, np.ndarray]:
+        env = FleetCoverageEnv([tile], fleet=Fleet(n_drones=1), observation=Observation(
+            layer_window_m=800.0, revealed_damage=revealed))
+        obs, _ = env.reset(seed=0, options=start)
+        for _ in range(10):
+            obs, *_ = env.step(STRAIGHT)
+        return obs["image"][2], env.coverage_grid.copy()
+
+    plain, covered = fly(tile, False)
+    shown, _ = fly(tile, True)
+    # Crop row 0 is ahead: the footprint is rows 36-59, the swath flown (200 m) below it.
+    swath = (slice(62, 80), slice(40, 56))
+    assert (plain[swath] == FLOOD_VALUE).all() and (shown[swath] == 255).all()
+    np.testing.assert_array_equal(shown[:34], plain[:34])  # ahead: nothing covered yet
+    # Damage in cells not yet covered does not change the observation.
+    hidden = tile.damage.copy()
+    hidden[~covered] = 0
+    again, _ = fly(dataclasses.replace(tile, damage=hidden), True)
+    np.testing.assert_array_equal(again, shown)
+
+
 # ---- determinism, metrics, render ----------------------------------------------------------
 def test_determinism_under_seed(village: Tile) -> None:
     tiles = [village, make_tile("village", seed=4)]
