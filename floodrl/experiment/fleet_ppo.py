@@ -83,8 +83,7 @@ class FleetPPO(PPO):
     def critic_blocks(self) -> int:
         """``B`` of the policy's privileged critic (:class:`~floodrl.policy.FleetPolicy`), 0
         without one."""
-        return int(getattr(self.policy, "critic_blocks", 0)) if isinstance(
-            self.policy, FleetPolicy) else 0
+        return self.policy.critic_blocks if isinstance(self.policy, FleetPolicy) else 0
 
     def critic_state(self, env: VecEnv) -> np.ndarray:
         """``(E, critic_state_dim(B))`` privileged critic input of the training env's current
@@ -144,8 +143,7 @@ class FleetPPO(PPO):
         callback.on_rollout_start()
         # A privileged critic reads the simulator's state beside each observation; the state
         # is the env's own, so a resumed run recomputes it from the restored episodes.
-        blocks = self.critic_blocks
-        critic = self.critic_state(env) if blocks else None
+        critic = self.critic_state(env) if self.critic_blocks else None
         while n_steps < n_rollout_steps:
             if self.use_sde and self.sde_sample_freq > 0 and n_steps % self.sde_sample_freq == 0:
                 self.policy.reset_noise(env.num_envs)

@@ -38,6 +38,8 @@ from stable_baselines3.common.policies import MultiInputActorCriticPolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
+from floodrl.sim.env import critic_state_dim
+
 CHANNELS_PER_DRONE = 4
 CONTEXT_CHANNELS = 2
 CONTEXT_LOCAL_CHANNELS = 1  # the damage prior beside the layers, with context channels
@@ -283,13 +285,6 @@ def _check_space(space: gym.Space) -> tuple[gym.spaces.Box, gym.spaces.Box]:
         raise ValueError(f"LateFusionExtractor: image has {channels} channels for {n_drones} "
                          "drones, expected 4 per drone (7 with context channels)")
     return image, vector
-
-
-def critic_state_dim(blocks: int) -> int:
-    """Size of the privileged critic's extra input for ``blocks × blocks`` map blocks: the
-    mission time left, then the uncovered share and the uncovered targets of every block
-    (:meth:`floodrl.sim.env.FleetSimulator.critic_state`)."""
-    return 1 + 2 * blocks * blocks
 
 
 class PrivilegedValueHead(nn.Module):

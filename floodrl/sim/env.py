@@ -99,6 +99,12 @@ def layer_window_m(sensor: Sensor, observation: Observation) -> float:
     return float(sensor.footprint_m if window is None else window)
 
 
+def critic_state_dim(blocks: int) -> int:
+    """Size of :meth:`FleetSimulator.critic_state` for ``blocks × blocks`` map blocks: the
+    mission time left, then the uncovered share and the uncovered targets of every block."""
+    return 1 + 2 * blocks * blocks
+
+
 def stored_tiles(tiles: Sequence[Tile]) -> tuple[Sequence[Tile], NDArray[np.int64],
                                                 NDArray[np.int64]]:
     """``(sources, entry_source, entry_k)``: the distinct stored tiles behind ``tiles`` (a
@@ -436,7 +442,7 @@ class FleetSimulator:
             target cells, ``log1p(count) / 8`` (:func:`floodrl.sim.kernels.critic_blocks`;
             drawn from the hidden damage layer, so for a critic that never flies).
         """
-        out = np.empty((len(envs), 1 + 2 * blocks * blocks), np.float32)
+        out = np.empty((len(envs), critic_state_dim(blocks)), np.float32)
         out[:, 0] = 1.0 - self.t_phys[envs] / float(self.physics.n_phys)
         maps = np.empty((len(envs), 2, blocks, blocks), np.float32)
         kernels.critic_blocks(self.cov, self.targets, self.env_slot, self.env_k,
