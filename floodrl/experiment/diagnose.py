@@ -14,6 +14,13 @@ and ``kl_clone_to_agent``: the mean ``KL(clone ‖ agent)`` per drone and decisi
 agent visits (nats; 0 when fine-tuning left the policy where it started), with the share of
 decisions where the two argmax actions differ. The critic's explained variance over PPO is in
 the train stage's MLflow run (SB3's ``train/explained_variance``, one point per update).
+
+With the ``teacher`` the clone imitated (the greedy planner on the saved prior), the report also
+holds the teacher's own validation metrics and, per policy, ``teacher_agreement``
+(:func:`teacher_agreement`): the share of drone decisions on the policy's own argmax flights
+where its action is the one the teacher takes in that state, the teacher labelling along as in
+DAgger. The cloning's fit accuracy is measured on the states it was fitted on; this is the
+accuracy on states it was not, so the two apart say whether the clone generalises.
 """
 
 from __future__ import annotations
@@ -27,7 +34,7 @@ import torch as th
 from numpy.typing import NDArray
 
 from floodrl.config import Params
-from floodrl.experiment.rollout import LoadedAgent
+from floodrl.experiment.rollout import LoadedAgent, MethodFactory, Predictor
 from floodrl.experiment.validation import validate
 from floodrl.tile import Tile
 
@@ -72,6 +79,55 @@ class _Probe:
         return self.pilot.predict(observation, state, episode_start, deterministic)
 
 
+class _Labelled:
+    """A controller that flies ``pilot`` while ``teacher``, fed the same observations and episode
+    starts with its own recurrent state, records whether it would take the same action (per
+    drone)."""
+
+    def __init__(self, pilot: Predictor, teacher: Predictor) -> None:
+        self.pilot = pilot
+        self.teacher = teacher
+        self.teacher_state: Any = None
+        self.agree: list[NDArray[np.bool_]] = []
+
+    def predict(self, observation: dict[str, NDArray[Any]], state: Any = None,
+                episode_start: NDArray[np.bool_] | None = None,
+                deterministic: bool = True) -> tuple[NDArray[Any], Any]:
+        """``pilot``'s actions ``(B, N)``; the teacher's agreement with them is recorded."""
+        label, self.teacher_state = self.teacher.predict(
+            observation, state=self.teacher_state, episode_start=episode_start,
+            deterministic=True)
+        action, state = self.pilot.predict(observation, state, episode_start, deterministic)
+        self.agree.append(np.asarray(action) == np.asarray(label))
+        return action, state
+
+
+def teacher_agreement(pilot: Predictor | MethodFactory, teacher: MethodFactory,
+                      val_tiles: Sequence[Tile], params: Params, n_seeds: int) -> float:
+    """The share of drone decisions on ``pilot``'s argmax validation flights (``n_seeds``
+    episodes per tile) where its action equals the action ``teacher`` takes in the same state.
+
+    Args:
+        pilot: The policy flown (or a factory building it per bank of environments).
+        teacher: A factory building the labelling controller per bank (it may keep state, as
+            the greedy planner does; it never flies).
+        val_tiles: The tiles flown.
+        params: Environment sections and spawn.
+        n_seeds: Episodes per tile.
+    """
+    built: list[_Labelled] = []
+
+    def make(bank: Sequence[Any]) -> _Labelled:
+        # As run_episodes tells a controller from a factory.
+        flown = pilot if hasattr(pilot, "predict") else pilot(bank)  # type: ignore[operator]
+        labelled = _Labelled(flown, teacher(bank))
+        built.append(labelled)
+        return labelled
+
+    validate(make, val_tiles, params, n_seeds)
+    return _mean([a for labelled in built for a in labelled.agree])
+
+
 def _mean(chunks: Sequence[NDArray[Any]]) -> float:
     return float(np.concatenate([c.ravel() for c in chunks]).mean()) if chunks else math.nan
 
@@ -106,7 +162,8 @@ class _Sampled:
 
 
 def diagnose(agent: LoadedAgent, clone: LoadedAgent | None, val_tiles: Sequence[Tile],
-             params: Params, n_seeds: int) -> dict[str, Any]:
+             params: Params, n_seeds: int, teacher: MethodFactory | None = None
+             ) -> dict[str, Any]:
     """The diagnosis of the module docstring.
 
     Args:
@@ -115,6 +172,8 @@ def diagnose(agent: LoadedAgent, clone: LoadedAgent | None, val_tiles: Sequence[
         val_tiles: The tiles flown (the validation tiles, variants included).
         params: All parameters (environment sections, spawn).
         n_seeds: Episodes per tile for each flight (validation seeds ``0 … n−1``).
+        teacher: Optional factory of the planner the clone imitated: adds ``"teacher":
+            {"argmax": {...}}`` and each policy's ``teacher_agreement``.
 
     Returns:
         ``{"agent": {...}, "clone": {...}, "kl_clone_to_agent": float, "argmax_differs":
@@ -128,4 +187,10 @@ def diagnose(agent: LoadedAgent, clone: LoadedAgent | None, val_tiles: Sequence[
         validate(probe, val_tiles, params, n_seeds)
         out["kl_clone_to_agent"] = round(_mean(probe.kl), 5)
         out["argmax_differs"] = round(_mean(probe.differ), 4)
+    if teacher is not None:
+        out["teacher"] = {"argmax": _kept(validate(teacher, val_tiles, params, n_seeds))}
+        for name, policy in (("agent", agent), ("clone", clone)):
+            if policy is not None:
+                out[name]["teacher_agreement"] = round(
+                    teacher_agreement(policy, teacher, val_tiles, params, n_seeds), 4)
     return out

@@ -4,13 +4,16 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
+from typing import Any
 
 import pytest
 import torch as th
 
-from floodrl.config import Params
-from floodrl.experiment.diagnose import diagnose
+from floodrl.config import Greedy, Params
+from floodrl.experiment.diagnose import diagnose, teacher_agreement
 from floodrl.experiment.rollout import LoadedAgent
+from floodrl.planners.greedy import GreedyPlanner
 from floodrl.policy import FleetPolicy, policy_kwargs
 from floodrl.sim.env import FleetCoverageEnv
 from floodrl.sim.fixtures import make_tile
@@ -62,3 +65,33 @@ def test_drift_and_entropy_follow_the_weights(tiles: list[Tile]) -> None:
     assert report["kl_clone_to_agent"] > 0.0
     assert report["agent"]["entropy"] < report["clone"]["entropy"]
     assert "clone" not in diagnose(other, None, tiles, _params(), n_seeds=1)
+
+
+def _greedy(bank: Sequence[Any]) -> GreedyPlanner:
+    """A greedy planner (uniform prior) sized for the bank's tiles."""
+    sim = bank[0].sim
+    params = _params()
+    return GreedyPlanner(params.fleet, params.sensor, params.observation,
+                         (float(sim.map_w), float(sim.map_h)), Greedy(), uniform_prior=0.01,
+                         res=float(sim.res))
+
+
+def test_teacher_agreement_is_one_for_the_teacher_itself_and_less_for_another(
+        tiles: list[Tile]) -> None:
+    agent, other = _agent(tiles, 0), _agent(tiles, 1, scale=50.0)
+    assert teacher_agreement(agent, lambda _: agent, tiles, _params(), n_seeds=1) == 1.0
+    assert teacher_agreement(other, lambda _: agent, tiles, _params(), n_seeds=1) < 1.0
+    # A stateful teacher gets its own state and the episode starts: a greedy planner labelling
+    # the flight of another greedy planner built the same way agrees at every decision.
+    assert teacher_agreement(_greedy, _greedy, tiles, _params(), n_seeds=2) == 1.0
+    assert teacher_agreement(agent, _greedy, tiles, _params(), n_seeds=1) < 1.0
+
+
+def test_the_diagnosis_with_a_teacher_reports_its_flight_and_each_agreement(
+        tiles: list[Tile]) -> None:
+    clone = _agent(tiles, 0)
+    report = diagnose(clone, clone, tiles, _params(), n_seeds=1, teacher=_greedy)
+    assert 0.0 <= report["teacher"]["argmax"]["coverage"] <= 1.0
+    assert report["agent"]["teacher_agreement"] == report["clone"]["teacher_agreement"]
+    assert 0.0 <= report["agent"]["teacher_agreement"] < 1.0
+    assert "teacher" not in diagnose(clone, clone, tiles, _params(), n_seeds=1)
