@@ -34,7 +34,7 @@ import torch as th
 from numpy.typing import NDArray
 
 from floodrl.config import Params
-from floodrl.experiment.rollout import LoadedAgent, MethodFactory, Predictor
+from floodrl.experiment.rollout import LoadedAgent, MethodFactory, Predictor, controller_for
 from floodrl.experiment.validation import validate
 from floodrl.tile import Tile
 
@@ -118,9 +118,7 @@ def teacher_agreement(pilot: Predictor | MethodFactory, teacher: MethodFactory,
     built: list[_Labelled] = []
 
     def make(bank: Sequence[Any]) -> _Labelled:
-        # As run_episodes tells a controller from a factory.
-        flown = pilot if hasattr(pilot, "predict") else pilot(bank)  # type: ignore[operator]
-        labelled = _Labelled(flown, teacher(bank))
+        labelled = _Labelled(controller_for(pilot, bank), teacher(bank))
         built.append(labelled)
         return labelled
 

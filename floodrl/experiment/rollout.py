@@ -65,6 +65,12 @@ class Predictor(Protocol):
 MethodFactory = Callable[[Sequence[Any]], Predictor]
 
 
+def controller_for(method: Predictor | MethodFactory, bank: Sequence[Any]) -> Predictor:
+    """``method`` itself when it is a controller (has ``predict``), else the one it builds for
+    the bank of environments ``bank``."""
+    return method if hasattr(method, "predict") else method(bank)  # type: ignore[operator, return-value]
+
+
 class ModelFileError(ValueError):
     """A model file is missing, unreadable or made for another environment."""
 
@@ -337,7 +343,7 @@ def run_episodes(
     keep = {(str(t), int(s)) for t, s in keep_trajectories}
     controllers: dict[str, Predictor] = {}
     for name, method in methods.items():
-        controllers[name] = method if hasattr(method, "predict") else method(bank)  # type: ignore[operator, assignment]
+        controllers[name] = controller_for(method, bank)
 
     rows: list[dict[str, Any]] = []
     disc_curves: list[NDArray[np.float64]] = []
