@@ -645,6 +645,24 @@ def plan_step(poses: NDArray[np.float64], value: NDArray[np.float64], res: float
     return actions, next_tail, next_esc, status, mid + 1
 
 
+def flown_actions(before: NDArray[np.float64], after: NDArray[np.float64], n_steps: int,
+                  dtheta: float, planned: NDArray[np.int64]) -> NDArray[np.int64]:
+    """The ``(N,)`` actions the fleet flew between poses ``before`` and ``after`` (``(N, 3)``).
+
+    A decision holds one action for its ``n_steps`` physics steps, each turning by ``(1 −
+    action) · dtheta`` radians, so the heading change tells the action. The planner stamps
+    what was flown, not what it proposed: when it labels another pilot's flight (DAgger) or a
+    shield overrides it, its coverage record still follows the fleet. A drone whose heading
+    change is no whole number of turns (a reset nobody flagged) keeps its ``planned`` action.
+    """
+    if n_steps <= 0 or dtheta <= 0.0:
+        return planned.copy()
+    turn = np.angle(np.exp(1j * (after[:, 2] - before[:, 2]))) / (n_steps * dtheta)
+    whole = np.rint(turn)
+    ok = (np.abs(turn - whole) < 0.25) & (np.abs(whole) <= 1.0)
+    return np.where(ok, 1 - whole, planned).astype(np.int64)
+
+
 @njit(cache=True, nogil=True)
 def _stamp_decision(cov: NDArray[np.uint8], tgt: NDArray[np.uint8], poses: NDArray[np.float64],
                     actions: NDArray[np.int64], n_steps: int, physics: Physics,
@@ -807,8 +825,14 @@ class GreedyPlanner(Planner[_EnvState]):
         cfg = self.config
         k, n_phys = self.physics.action_repeat, self.physics.n_phys
         if st.last_poses is not None:
-            n_steps = min(k, n_phys - (st.decision - 1) * k)
-            _stamp_decision(st.cov, self._zero, st.last_poses, st.last_actions, max(n_steps, 0),
+            n_steps = max(min(k, n_phys - (st.decision - 1) * k), 0)
+            flown = flown_actions(st.last_poses, poses, n_steps,
+                                  self.physics.yaw_rate * self.physics.dt, st.last_actions)
+            if (flown != st.last_actions).any():
+                # Someone else (a pilot it labels, a shield) chose this decision: the previous
+                # plan's continuation no longer starts where the fleet is.
+                st.has_tail = False
+            _stamp_decision(st.cov, self._zero, st.last_poses, flown, n_steps,
                             self.physics, self.res)
         if image is not None:
             _reveal(np.ascontiguousarray(image, np.uint8), poses, st.prior, st.seen, st.dmg,

@@ -126,6 +126,44 @@ def test_planner_record_mirrors_the_env_and_reads_revealed_damage() -> None:
     assert st.dmg.sum() == pytest.approx(expected, rel=0.02)
 
 
+def test_record_follows_the_flown_actions_when_another_pilot_flies() -> None:
+    # Labelling a pilot's flight (DAgger, teacher agreement), the planner's coverage record
+    # must follow what was flown, not what it proposed.
+    tile = make_tile("village", seed=3)
+    env = FleetCoverageEnv([tile], spawn_mode="gaussian_formation")
+    planner = GreedyPlanner(FLEET, SENSOR, Observation(), MAP, Greedy(), uniform_prior=0.01)
+    pilot = LawnmowerPlanner(FLEET, SENSOR, MAP)
+    obs, _ = env.reset(seed=2)
+    start, done, differ = True, False, 0
+    while not done:
+        proposed, _ = planner.predict(obs, episode_start=np.array([start]))
+        flown, _ = pilot.predict(obs, episode_start=np.array([start]))
+        start = False
+        st = planner._envs[0]
+        assert st is not None
+        assert ((st.cov > 0) != env.coverage_grid).sum() <= 5
+        differ += int((proposed != flown).any())
+        obs, _, term, trunc, _ = env.step(flown)
+        done = term or trunc
+    assert differ > 10
+
+
+def test_flown_actions_read_the_heading_change() -> None:
+    from floodrl.planners.greedy import flown_actions
+
+    dth = PHYSICS.yaw_rate * PHYSICS.dt
+    k = PHYSICS.action_repeat
+    before = np.array([[100.0, 100.0, 3.1], [200.0, 200.0, 0.0], [300.0, 300.0, -3.1]])
+    after = before.copy()
+    after[0, 2] = 3.1 + k * dth - 2 * math.pi  # left turn across the ±π seam
+    after[2, 2] = -3.1 - k * dth + 2 * math.pi  # right turn across it
+    planned = np.array([1, 0, 1])
+    assert flown_actions(before, after, k, dth, planned).tolist() == [0, 1, 2]
+    # A jump that is no whole turn keeps the plan.
+    after[1, 2] = 0.5 * k * dth
+    assert flown_actions(before, after, k, dth, planned).tolist()[1] == 0
+
+
 def test_test_spawns_no_crash_and_coverage_near_the_lawnmower() -> None:
     tiles = [make_tile("village", seed=s) for s in range(3)]
     env = FleetCoverageEnv(tiles, spawn_mode="gaussian_formation")
