@@ -116,6 +116,7 @@ profiles:                        # what a profile sets on top of policy/ppo/trai
     ppo: {n_steps: 128, batch_size: 512, n_epochs: 4}
 policy:
   arch: fast                     # paper (late fusion on 96x96, sec. 3.5) | fast (same on 32x32)
+  hint_logit: 0.0                # > 0: residual policy over the greedy planner's advice (logit bonus)
 ppo:                             # stable_baselines3.PPO arguments (tuned on the val tiles)
   learning_rate: 0.00015         # low: PPO fine-tunes the cloned planner (5e-4 undid the clone)
   lr_schedule: linear            # constant | linear (learning_rate -> 0 at the last step)

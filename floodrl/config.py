@@ -592,9 +592,14 @@ class Policy:
     Attributes:
         arch: ``paper`` — the paper's late-fusion CNN on 96×96 crops (for a GPU); ``fast`` — a
             small late-fusion CNN on crops averaged down inside the network (for a CPU).
+        hint_logit: 0 = off. ``β > 0`` = a residual policy over the greedy planner (not in the
+            paper): the observation carries the planner's joint action, the logits get ``β``
+            on it, and the action head starts at zero, so training starts from the planner
+            itself instead of a clone of it (:mod:`floodrl.experiment.planner_hint`).
     """
 
     arch: Arch = "fast"
+    hint_logit: Annotated[Float, Field(ge=0, le=20)] = 0.0
 
 
 @_section("ppo")

@@ -26,6 +26,7 @@ from floodrl.experiment.diagnose import diagnose
 from floodrl.experiment.methods import agent_method, imitation_teacher
 from floodrl.experiment.prior_channels import context_tiles
 from floodrl.experiment.prior_model import PriorModel
+from floodrl.experiment.rollout import LoadedAgent
 from floodrl.experiment.stage_inputs import load_split
 from floodrl.experiment.train import validation_tiles
 from floodrl.io import write_atomic
@@ -50,6 +51,9 @@ def main(argv: list[str] | None = None) -> int:
         agent = agent_method(root / paths.MODEL, params, tiles)
         clone = (agent_method(root / paths.CLONE, params, tiles)
                  if (root / paths.CLONE).is_file() else None)
+        if not isinstance(agent, LoadedAgent) or not isinstance(clone, LoadedAgent | None):
+            raise ValueError(f"{root / paths.MODEL}: the diagnosis does not fly residual "
+                             "policies over the planner (policy.hint_logit) yet")
         teacher = None
         if params.train.imitation != "none" and (root / paths.PRIOR).is_file():
             teacher = imitation_teacher(params, [], tiles, PriorModel.load(root / paths.PRIOR))

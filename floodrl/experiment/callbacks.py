@@ -36,6 +36,7 @@ from tqdm import tqdm
 
 from floodrl.config import Params
 from floodrl.experiment import resume
+from floodrl.experiment.planner_hint import HintedFactory
 from floodrl.experiment.tracking import log_metrics
 from floodrl.experiment.validation import is_better, validate
 from floodrl.io import write_atomic, write_json_atomic
@@ -236,6 +237,8 @@ class ValidationCallback(EventCallback):
         progress: Where the last row is shown, or None.
         validate_at_start: Also validate before the first update of a fresh run (a cloned
             policy competes for the best model too).
+        hint_planner: For a residual policy over a planner (``policy.hint_logit``), the
+            planner factory whose advice the validation flights carry; None = none.
 
     Attributes:
         last_row: The row of the last validation, or None.
@@ -245,8 +248,10 @@ class ValidationCallback(EventCallback):
     def __init__(self, val_tiles: Sequence[Tile], params: Params, state: CheckpointState,
                  clock: ClockCallback, callback_after_eval: BaseCallback | None = None,
                  progress: ProgressCallback | None = None,
-                 validate_at_start: bool = False) -> None:
+                 validate_at_start: bool = False,
+                 hint_planner: Callable[[Sequence[Any]], Any] | None = None) -> None:
         super().__init__(callback_after_eval)
+        self.hint_planner = hint_planner
         self.val_tiles = list(val_tiles)
         self.params = params
         self.state = state
@@ -278,7 +283,9 @@ class ValidationCallback(EventCallback):
 
     def validate(self) -> dict[str, float]:
         """Validate now; returns the row (also appended to :attr:`history`)."""
-        row = validate(self.model, self.val_tiles, self.params, self.params.train.eval_seeds)
+        controller: Any = (self.model if self.hint_planner is None
+                           else HintedFactory(self.model, self.hint_planner))
+        row = validate(controller, self.val_tiles, self.params, self.params.train.eval_seeds)
         row["step"] = float(self.num_timesteps)
         row["wall_s"] = self.clock.wall_s()
         self.state["history"].append(row)

@@ -57,7 +57,7 @@ class _Probe:
     def _categoricals(self, agent: LoadedAgent, observation: dict[str, NDArray[Any]]
                       ) -> list[th.distributions.Categorical]:
         obs, _ = agent.policy.obs_to_tensor(observation)
-        dist = agent.policy.get_distribution(obs)
+        dist = agent.policy.get_distribution(obs)  # type: ignore[arg-type]
         # SB3's MultiCategoricalDistribution: one Categorical per drone.
         return list(dist.distribution)  # type: ignore[attr-defined, arg-type]
 

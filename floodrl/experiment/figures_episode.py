@@ -37,6 +37,7 @@ from floodrl.experiment.figures_style import (
     save_figure,
     write_no_dem,
 )
+from floodrl.experiment.rollout import controller_for
 from floodrl.io import atomic_path
 from floodrl.sim.env import layer_window_m
 from floodrl.tile import Tile
@@ -291,7 +292,8 @@ def episode_frames(tile: Tile, agent: Any, params: Params, seed: int, every: int
 
     Args:
         tile: The tile flown (test spawn, seed ``seed``).
-        agent: A controller with SB3's batched ``predict``.
+        agent: A controller with SB3's batched ``predict``, or a factory building one for the
+            episode's environment.
         params: All parameters.
         seed: Episode seed.
         every: Keep every this many decisions as a frame (and the last).
@@ -315,9 +317,10 @@ def episode_frames(tile: Tile, agent: Any, params: Params, seed: int, every: int
 
     picture()
     done, k = False, 0
+    controller = controller_for(agent, [env])
     while not done:
         batch = {key: value[None] for key, value in obs.items()}
-        action, _ = agent.predict(batch, deterministic=True)
+        action, _ = controller.predict(batch, deterministic=True)
         obs, _, terminated, truncated, _ = env.step(np.asarray(action)[0])
         done = bool(terminated or truncated)
         k += 1

@@ -30,10 +30,18 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from floodrl import paths
 from floodrl.config import Params
+from floodrl.experiment.planner_hint import HintedFactory
 from floodrl.experiment.prior_channels import fit_prior
 from floodrl.experiment.prior_model import PriorModel, static_layers
-from floodrl.experiment.rollout import LoadedAgent, MethodFactory, Predictor, load_agent
+from floodrl.experiment.rollout import (
+    LoadedAgent,
+    MethodFactory,
+    ModelFileError,
+    Predictor,
+    load_agent,
+)
 from floodrl.planners.fixed_pattern import FixedPatternPlan, FixedPatternPlanner
 from floodrl.planners.greedy import GreedyPlanner
 from floodrl.planners.lawnmower import LawnmowerPlanner
@@ -74,22 +82,37 @@ class FittedBaselines(Protocol):
         ...
 
 
-def agent_method(model_path: Path, params: Params, tiles: Sequence[Tile]) -> LoadedAgent:
+def agent_method(model_path: Path, params: Params, tiles: Sequence[Tile]
+                 ) -> LoadedAgent | HintedFactory:
     """The trained agent at ``model_path``, read for the environment it will fly (nothing in
     the file is unpickled, see :func:`~floodrl.experiment.rollout.load_agent`).
 
     Args:
         model_path: The SB3 PPO zip (``models/agent.zip``).
-        params: All parameters (the environment sections build the probe env).
+        params: All parameters (the environment sections build the probe env; ``baselines``
+            the planner of a residual policy).
         tiles: The tiles to fly; the first one builds a probe env with ``spawn.test``.
 
     Returns:
-        The loaded model (a :class:`~floodrl.experiment.rollout.Predictor`).
+        The loaded model (a :class:`~floodrl.experiment.rollout.Predictor`), or for a residual
+        policy over the greedy planner (:mod:`floodrl.experiment.planner_hint`) a factory
+        giving it, per bank of environments, a planner on the prior saved beside it
+        (``prior.skops``).
 
     Raises:
-        ModelFileError: If the model is missing, corrupt or made for another environment.
+        ModelFileError: If the model is missing, corrupt or made for another environment, or
+            a residual policy has no readable prior beside it.
     """
-    return load_agent(model_path, probe_env(params, tiles))
+    agent = load_agent(model_path, probe_env(params, tiles))
+    if not agent.policy.hint_logit:
+        return agent
+    prior_path = Path(model_path).parent / paths.PRIOR.name
+    try:
+        prior = PriorModel.load(prior_path)
+    except (OSError, ValueError) as error:
+        raise ModelFileError(f"{prior_path}: a residual policy over the greedy planner needs "
+                             f"the prior it was trained with ({error})") from None
+    return HintedFactory(agent, greedy_factory(prior, params))
 
 
 def probe_env(params: Params, tiles: Sequence[Tile]) -> FleetCoverageEnv:

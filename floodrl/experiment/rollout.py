@@ -38,6 +38,7 @@ from stable_baselines3.common.save_util import is_json_serializable
 from stable_baselines3.common.utils import set_random_seed
 
 from floodrl.config import Fleet, Observation, Reward, Sensor, Spawn
+from floodrl.experiment.planner_hint import hint_space
 from floodrl.io import atomic_path
 from floodrl.policy import FleetPolicy, LateFusionExtractor, LateFusionSpec
 from floodrl.sim.env import FleetCoverageEnv
@@ -252,14 +253,16 @@ def load_agent(path: Path, env: Any, device: str = "cpu") -> LoadedAgent:
             raise ValueError("data or policy.pth is not a mapping")
     except Exception as error:
         raise ModelFileError(f"{path}: corrupt model file ({_first_line(error)})") from None
-    _check_space(data, "observation_space", env.observation_space, path)
-    _check_space(data, "action_space", env.action_space, path)
     kwargs = _policy_kwargs(data, path)
+    # A residual policy over a planner reads the planner's advice beside the observation.
+    space = hint_space(env.observation_space) if kwargs.get("hint_logit") else env.observation_space
+    _check_space(data, "observation_space", space, path)
+    _check_space(data, "action_space", env.action_space, path)
     seed = data.get("seed")
     if isinstance(seed, int) and not isinstance(seed, bool):
         set_random_seed(seed, using_cuda=th.device(device).type == "cuda")
     try:
-        policy = FleetPolicy(env.observation_space, env.action_space, _no_learning,
+        policy = FleetPolicy(space, env.action_space, _no_learning,
                              use_sde=bool(data.get("use_sde", False)), **kwargs)
         policy = policy.to(device)
         policy.load_state_dict(state)

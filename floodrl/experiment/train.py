@@ -67,7 +67,8 @@ from floodrl.experiment.expert_iteration import best_of_k
 from floodrl.experiment.fleet_ppo import FleetPPO
 from floodrl.experiment.group_relative import fly_groups, group_relative_update
 from floodrl.experiment.imitation import clone_behaviour, collect_demonstrations
-from floodrl.experiment.methods import imitation_teacher, lawnmower_factory
+from floodrl.experiment.methods import greedy_factory, imitation_teacher, lawnmower_factory
+from floodrl.experiment.planner_hint import HintVecEnv, sim_bank
 from floodrl.experiment.prior_channels import (
     attach_prior,
     attach_prior_lazily,
@@ -170,7 +171,8 @@ def training_config(params: Params) -> dict[str, Any]:
     ``baselines`` section too when the run clones a planner or sees the prior's context
     channels."""
     names = ["fleet", "sensor", "observation", "reward", "spawn", "policy", "ppo", "train"]
-    if params.train.imitation != "none" or uses_context(params.observation):
+    if (params.train.imitation != "none" or uses_context(params.observation)
+            or params.policy.hint_logit):
         names.append("baselines")
     return {name: as_dict(getattr(params, name)) for name in names} | {"profile": params.profile}
 
@@ -249,7 +251,8 @@ def train_agent(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params: 
                 baseline: Predictor | Callable[[Sequence[Any]], Predictor] | None = None,
                 on_validation: Callable[[dict[str, float]], None] | None = None,
                 teacher: Callable[[Sequence[Any]], Any] | None = None,
-                clone_path: Path | None = None) -> TrainResult:
+                clone_path: Path | None = None,
+                hint_planner: Callable[[Sequence[Any]], Any] | None = None) -> TrainResult:
     """Train (or resume training) the fleet policy.
 
     Args:
@@ -265,19 +268,29 @@ def train_agent(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params: 
             and searched against in expert iteration (``train.exit_iterations``).
         clone_path: Where the policy at step 0 (the clone, or the untrained start) is
             written, for evaluation beside the trained agent; None = not written.
+        hint_planner: With ``policy.hint_logit > 0``, the planner factory whose advice the
+            observations carry (:mod:`floodrl.experiment.planner_hint`), called with the
+            training envs and with each validation bank.
 
     Returns:
         The :class:`TrainResult`; the MLflow run, if one is active, received the curves.
 
     Raises:
-        ValueError: Without training or validation tiles, or without a teacher when
-            ``train.imitation`` asks for one.
+        ValueError: Without training or validation tiles, without a teacher when
+            ``train.imitation`` asks for one, or without a planner (or with imitation) when
+            ``policy.hint_logit`` asks for the planner's advice.
     """
     if not train_tiles:
         raise ValueError("train: no training tiles")
     if not val_tiles:
         raise ValueError("train: no validation tiles")
     cfg = params.train
+    hint = params.policy.hint_logit
+    if hint and cfg.imitation != "none":
+        raise ValueError(f"policy.hint_logit={hint}: the policy starts from the planner "
+                         f"itself; set train.imitation: none (got {cfg.imitation!r})")
+    if hint and hint_planner is None:
+        raise ValueError(f"policy.hint_logit={hint}: no planner was given for the advice")
     val_tiles = validation_tiles(val_tiles, params)
     device = select_device(cfg.device)
     set_torch_threads(cfg.torch_threads)
@@ -287,6 +300,8 @@ def train_agent(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params: 
     checkpoint_dir.mkdir(parents=True, exist_ok=True)
 
     venv: VecEnv = make_training_env(train_tiles, params, cfg.seed)
+    if hint and hint_planner is not None:
+        venv = HintVecEnv(venv, hint_planner(sim_bank(venv)))
     if params.ppo.normalize_reward:  # its statistics, on resume, from the run state
         venv = VecNormalize(venv, norm_obs=False, norm_reward=True, gamma=params.ppo.gamma)
     if state is not None:
@@ -299,7 +314,8 @@ def train_agent(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params: 
         if hp.pop("lr_schedule") == "linear":
             hp["learning_rate"] = LinearSchedule(params.ppo.learning_rate)
         model = FleetPPO(FleetPolicy, venv, seed=cfg.seed, device=device, verbose=0,
-                         policy_kwargs=policy_kwargs(params.policy.arch, cfg.critic_blocks),
+                         policy_kwargs=policy_kwargs(params.policy.arch, cfg.critic_blocks,
+                                                     hint),
                          **hp)
         resumed_from = 0
         state = new_state(fp, cfg.eval_every_steps, cfg.checkpoint_every_steps)
@@ -330,7 +346,8 @@ def train_agent(train_tiles: Sequence[Tile], val_tiles: Sequence[Tile], params: 
                                  cfg.min_val_gain)
     validation = ValidationCallback(val_tiles, params, state, clock, callback_after_eval=keep_best,
                                     progress=progress,
-                                    validate_at_start=bool(state.get("imitation")))
+                                    validate_at_start=bool(state.get("imitation")) or bool(hint),
+                                    hint_planner=hint_planner if hint else None)
     checkpoint = CheckpointCallback(checkpoint_dir, state, cfg.checkpoint_every_steps, clock,
                                     validation)
     chain: list[BaseCallback] = [CriticWarmupCallback(cfg.critic_warmup_steps),
@@ -504,10 +521,14 @@ def _imitate(model: PPO, train_tiles: Sequence[Tile], params: Params,
 
 
 def agent_label(params: Params, result: TrainResult) -> str:
-    """What made the kept agent: ``PPO`` (from scratch), ``clone`` (the kept model is the
-    step-0 clone), or the clone and the phases up to the kept one, in order: ``clone + ExIt``,
-    ``clone + GRPO``, ``clone + ExIt + GRPO``, ``clone + PPO``, ``clone + ExIt + GRPO + PPO``…"""
+    """What made the kept agent: ``greedy + residual PPO`` or ``greedy (residual at zero)``
+    with the planner's advice (``policy.hint_logit``), ``PPO`` (from scratch), ``clone`` (the
+    kept model is the step-0 clone), or the clone and the phases up to the kept one, in order:
+    ``clone + ExIt``, ``clone + GRPO``, ``clone + ExIt + GRPO``, ``clone + PPO``, ``clone +
+    ExIt + GRPO + PPO``…"""
     step = result.best["step"]
+    if params.policy.hint_logit:
+        return "greedy + residual PPO" if step > 0 else "greedy (residual at zero)"
     if params.train.imitation == "none":
         return "PPO" if step > 0 else "untrained"
     name = f"{params.train.imitation} clone"
@@ -576,7 +597,8 @@ def run_train(params: Params, root: Path) -> dict[str, Any]:
                                  root / paths.CHECKPOINTS,
                                  baseline=lawnmower_factory(params, val_tiles[0].size_m[1]),
                                  teacher=imitation_teacher(params, train_tiles, val_tiles, prior),
-                                 clone_path=out[paths.CLONE])
+                                 clone_path=out[paths.CLONE],
+                                 hint_planner=greedy_factory(prior, params))
             write_csv_atomic(pd.DataFrame(result.history), out[paths.TRAIN_HISTORY],
                              float_format="%.6g")
             best = {k: v for k, v in result.best.items() if k not in ("step", "wall_s")}

@@ -19,7 +19,7 @@ __all__ = ["FAST_SPEC", "PAPER_SPEC", "SPECS", "FleetPolicy", "LateFusionExtract
            "LateFusionSpec", "PrivilegedValueHead", "critic_state_dim", "policy_kwargs"]
 
 
-def policy_kwargs(arch: str, critic_blocks: int = 0) -> dict[str, Any]:
+def policy_kwargs(arch: str, critic_blocks: int = 0, hint_logit: float = 0.0) -> dict[str, Any]:
     """``policy_kwargs`` for :class:`FleetPolicy` (or SB3's ``MultiInputPolicy``) with a
     late-fusion extractor.
 
@@ -32,6 +32,8 @@ def policy_kwargs(arch: str, critic_blocks: int = 0) -> dict[str, Any]:
         arch: ``"paper"`` or ``"fast"``.
         critic_blocks: 0, or ``B`` for :class:`FleetPolicy`'s privileged critic (a key only
             then, so other models' kwargs are as before).
+        hint_logit: 0, or ``β`` for :class:`FleetPolicy`'s residual policy over the planner's
+            advice (a key only then).
 
     Raises:
         ValueError: On an unknown architecture.
@@ -50,4 +52,6 @@ def policy_kwargs(arch: str, critic_blocks: int = 0) -> dict[str, Any]:
     }
     if critic_blocks:
         kwargs["critic_blocks"] = int(critic_blocks)
+    if hint_logit:
+        kwargs["hint_logit"] = float(hint_logit)
     return kwargs

@@ -44,6 +44,7 @@ CHANNELS_PER_DRONE = 4
 CONTEXT_CHANNELS = 2
 CONTEXT_LOCAL_CHANNELS = 1  # the damage prior beside the layers, with context channels
 VECTOR_PER_DRONE = 4
+HINT_KEY = "hint"  # the planner's advice, (3N,) uint8 one-hots (floodrl.experiment.planner_hint)
 
 
 @dataclass(frozen=True)
@@ -221,9 +222,12 @@ class LateFusionExtractor(BaseFeaturesExtractor):
         :meth:`resample_observation`'s output)."""
         image, vector = _check_space(self._observation_space)
         size = self.spec.input_px
-        return gym.spaces.Dict({
+        out: dict[str, gym.Space[Any]] = {
             "image": gym.spaces.Box(0, 255, (int(image.shape[0]), size, size), np.uint8),
-            "vector": vector})
+            "vector": vector}
+        if HINT_KEY in self._observation_space.spaces:  # type: ignore[attr-defined]
+            out[HINT_KEY] = self._observation_space[HINT_KEY]  # type: ignore[index]
+        return gym.spaces.Dict(out)
 
     def resample_observation(self, observations: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
         """A batch of observations with the image :meth:`resample`-d to the network's input
@@ -268,8 +272,10 @@ def _resolve_spec(arch: str | LateFusionSpec) -> LateFusionSpec:
 
 
 def _check_space(space: gym.Space) -> tuple[gym.spaces.Box, gym.spaces.Box]:
-    if not isinstance(space, gym.spaces.Dict) or set(space.spaces) != {"image", "vector"}:
-        raise ValueError(f"LateFusionExtractor: expected a Dict(image, vector) space, got {space}")
+    if not isinstance(space, gym.spaces.Dict) or set(space.spaces) - {HINT_KEY} != {"image",
+                                                                                   "vector"}:
+        raise ValueError(f"LateFusionExtractor: expected a Dict(image, vector[, hint]) space, "
+                         f"got {space}")
     image, vector = space.spaces["image"], space.spaces["vector"]
     if not isinstance(image, gym.spaces.Box) or len(image.shape) != 3:
         raise ValueError(f"LateFusionExtractor: image must be a (C·N, H, W) Box, got {image}")
@@ -326,6 +332,11 @@ class FleetPolicy(MultiInputActorCriticPolicy):
             their log-probabilities, so PPO learns from what was flown instead of from
             proposals a shield silently replaced. Not saved with the model; ``predict`` (test
             time) leaves actions unshielded, for the environment's own shield.
+        hint_logit: 0, or ``β > 0`` for a **residual policy over a planner**: the observation
+            has ``hint`` ``(batch, 3·N)`` (the planner's joint action, one-hot per drone,
+            :mod:`floodrl.experiment.planner_hint`), the action logits are the action head's
+            plus ``β · hint``, and the action head starts at zero, so the untrained policy's
+            argmax is the planner's action.
         critic_blocks: 0, or ``B`` for a **privileged critic**: the value head is a
             :class:`PrivilegedValueHead` that also reads ``obs["critic"]`` ``(batch,
             critic_state_dim(B))`` (mission time left, per-block coverage and undiscovered
@@ -336,15 +347,23 @@ class FleetPolicy(MultiInputActorCriticPolicy):
 
     action_shield: Any = None
 
-    def __init__(self, *args: Any, critic_blocks: int = 0, **kwargs: Any) -> None:
+    def __init__(self, *args: Any, critic_blocks: int = 0, hint_logit: float = 0.0,
+                 **kwargs: Any) -> None:
         if critic_blocks < 0:
             raise ValueError(f"FleetPolicy: critic_blocks={critic_blocks} must be >= 0")
+        if not hint_logit >= 0.0:
+            raise ValueError(f"FleetPolicy: hint_logit={hint_logit} must be >= 0")
         self.critic_blocks = int(critic_blocks)  # read by _build, which the parent calls
+        self.hint_logit = float(hint_logit)
         super().__init__(*args, **kwargs)
+        if self.hint_logit and HINT_KEY not in self.observation_space.spaces:  # type: ignore[attr-defined]
+            raise ValueError("FleetPolicy: hint_logit > 0 needs a 'hint' observation "
+                             "(floodrl.experiment.planner_hint.hint_space)")
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
         data["critic_blocks"] = self.critic_blocks
+        data["hint_logit"] = self.hint_logit
         return data
 
     def _build(self, lr_schedule: Any) -> None:
@@ -352,6 +371,11 @@ class FleetPolicy(MultiInputActorCriticPolicy):
         :class:`PrivilegedValueHead` (made on a forked generator, so the rest of the run draws
         the same random numbers as without it), and the optimiser over all parameters."""
         super()._build(lr_schedule)
+        if self.hint_logit:
+            # The correction starts at zero: the untrained policy is the planner.
+            with th.no_grad():
+                for tensor in self.action_net.parameters():
+                    tensor.zero_()
         if not self.critic_blocks:
             return
         vector = self.observation_space["vector"]  # type: ignore[index]
@@ -371,13 +395,26 @@ class FleetPolicy(MultiInputActorCriticPolicy):
         extra = th.cat([obs["critic"].float(), obs["vector"].float()], dim=1)
         return self.value_net(latent_vf, extra)
 
+    def _distribution(self, latent_pi: th.Tensor, obs: dict[str, th.Tensor]) -> Any:
+        """The action distribution: SB3's from the actor latent, plus ``β · hint`` on the
+        logits of a residual policy."""
+        if not self.hint_logit:
+            return self._get_action_dist_from_latent(latent_pi)
+        logits = self.action_net(latent_pi) + self.hint_logit * obs[HINT_KEY].float()
+        return self.action_dist.proba_distribution(action_logits=logits)  # type: ignore[call-arg]
+
+    def get_distribution(self, obs: dict[str, th.Tensor]) -> Any:  # type: ignore[override]
+        """The action distribution of a batch (what ``predict`` samples or takes the mode of)."""
+        latent_pi = self.mlp_extractor.forward_actor(self.extract_features(obs))
+        return self._distribution(latent_pi, obs)
+
     def evaluate_actions(self, obs: dict[str, th.Tensor],  # type: ignore[override]
                          actions: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor | None]:
         """SB3's values, log-probabilities and entropy of ``actions``; values through
         :class:`PrivilegedValueHead` with ``critic_blocks``."""
         features = self.extract_features(obs)
         latent_pi, latent_vf = self.mlp_extractor(features)
-        distribution = self._get_action_dist_from_latent(latent_pi)
+        distribution = self._distribution(latent_pi, obs)
         log_prob = distribution.log_prob(actions)
         return self._value(latent_vf, obs), log_prob, distribution.entropy()
 
@@ -387,7 +424,7 @@ class FleetPolicy(MultiInputActorCriticPolicy):
         features = self.extract_features(obs)
         latent_pi, latent_vf = self.mlp_extractor(features)
         values = self._value(latent_vf, obs)
-        distribution = self._get_action_dist_from_latent(latent_pi)
+        distribution = self._distribution(latent_pi, obs)
         actions = distribution.get_actions(deterministic=deterministic)
         if self.action_shield is not None:
             safe, _ = self.action_shield.filter(obs["vector"].detach().cpu().numpy(),
