@@ -103,8 +103,10 @@ def evaluate_methods(params: Params, root: Path, tiles: Sequence[Tile],
         AGENT: agent,
         LAWNMOWER: lawnmower_factory(params, tiles[0].size_m[1]),
     }
-    if params.train.imitation != "none" and (root / paths.CLONE).is_file():
-        # The agent's start, so that what training after the clone added can be measured.
+    if ((params.train.imitation != "none" or params.policy.hint_logit)
+            and (root / paths.CLONE).is_file()):
+        # The agent's start (a clone, or the planner itself under a residual at zero), so
+        # that what training after it added can be measured.
         methods[CLONE] = agent_method(root / paths.CLONE, params, tiles)
     if params.baselines.methods:
         if fit_baselines_now:
