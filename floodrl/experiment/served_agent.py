@@ -11,7 +11,10 @@ MLflow wrapper (no ``python_model.pkl``) nor SB3's objects.
 
 The model's input is a batch of observations ``{"image": uint8 (B, C·N, P, P), "vector":
 float32 (B, 4N)}`` (the environment's, :class:`floodrl.sim.env.FleetCoverageEnv`); its output
-the deterministic actions, int64 ``(B, N)`` in {0, 1, 2} (left, straight, right per drone).
+the deterministic actions, int64 ``(B, N)`` in {0, 1, 2} (left, straight, right per drone). A
+residual policy over the greedy planner (``policy.hint_logit``) also takes ``hint``, uint8 ``(B,
+3N)``: the planner's advice, which the caller computes with its own planner
+(:mod:`floodrl.experiment.planner_hint`); its input example advises straight flight.
 
 MLflow itself is reached only through :mod:`~floodrl.experiment.tracking`.
 """
@@ -32,6 +35,7 @@ from numpy.typing import NDArray
 
 from floodrl.config import Params
 from floodrl.experiment.methods import probe_env
+from floodrl.experiment.planner_hint import HINT_KEY, one_hot
 from floodrl.experiment.rollout import ModelFileError, load_agent
 from floodrl.experiment.tracking import log_pyfunc_model, run_tags
 from floodrl.tile import Tile
@@ -102,12 +106,14 @@ class ServedAgent:
         except (OSError, ValueError, KeyError, TypeError) as error:
             raise ModelFileError(f"{record_path}: unreadable space record ({error})") from None
         self.agent = load_agent(folder / AGENT_FILE, probe)
+        self.keys = tuple(self.agent.observation_space.spaces)  # type: ignore[attr-defined]
 
     def predict(self, model_input: Mapping[str, NDArray[Any]],
                 params: Mapping[str, Any] | None = None) -> NDArray[np.int64]:
         """Actions ``(B, N)`` int64 for observations ``{"image": (B, C·N, P, P) uint8,
-        "vector": (B, 4N) float32}`` (``params`` unused)."""
-        batch = {key: np.asarray(model_input[key]) for key in ("image", "vector")}
+        "vector": (B, 4N) float32}`` (and ``"hint": (B, 3N) uint8`` for a residual policy;
+        ``params`` unused)."""
+        batch = {key: np.asarray(model_input[key]) for key in self.keys}
         actions, _ = self.agent.predict(batch, deterministic=True)
         return np.asarray(actions, dtype=np.int64)
 
@@ -162,7 +168,10 @@ def log_agent_model(model_path: Path, params: Params, tiles: Sequence[Tile],
     with tempfile.TemporaryDirectory(prefix="floodrl-agent-") as tmp:
         folder = Path(tmp)
         package(model_path, env, folder)
-        output = ServedAgent(folder).predict(example)
+        served = ServedAgent(folder)
+        if HINT_KEY in served.keys:
+            example[HINT_KEY] = one_hot(np.ones((1, params.fleet.n_drones), np.int64))
+        output = served.predict(example)
         tags = {k: v for k, v in run_tags("train", params.data.scenario, root).items()
                 if not k.startswith("mlflow.")}
         tags["arch"] = params.policy.arch

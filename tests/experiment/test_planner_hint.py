@@ -22,6 +22,7 @@ from floodrl.experiment.planner_hint import (
     with_hint,
 )
 from floodrl.experiment.prior_channels import fit_prior
+from floodrl.experiment.served_agent import ServedAgent, package
 from floodrl.experiment.train import make_training_env, train_agent
 from floodrl.experiment.validation import validate
 from floodrl.planners.greedy import GreedyPlanner
@@ -148,6 +149,17 @@ def test_a_residual_policy_starts_as_the_planner_and_flies_from_its_file(tmp_pat
     again = validate(clone, val, params, params.train.eval_seeds)
     assert again["discovery"] == pytest.approx(planner["discovery"])
     assert callable(clone) and not hasattr(clone, "predict")
+    # Served (MLflow pyfunc), it takes the caller's advice beside the observation.
+    folder = tmp_path / "served"
+    folder.mkdir()
+    env = FleetCoverageEnv(val, fleet=params.fleet, sensor=params.sensor,
+                           observation=params.observation, reward=params.reward)
+    package(models / "clone.zip", env, folder)
+    obs, _ = env.reset(seed=0)
+    advice = one_hot(np.array([[0, 2, 1]]))
+    served = ServedAgent(folder).predict({**{k: v[None] for k, v in obs.items()},
+                                          HINT_KEY: advice})
+    assert served.tolist() == [[0, 2, 1]]
     (models / "prior.skops").unlink()
     with pytest.raises(ValueError, match="prior.skops"):
         agent_method(models / "agent.zip", params, val)
