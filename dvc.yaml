@@ -146,6 +146,7 @@ stages:
       - floodrl/experiment/group_relative.py
       - floodrl/experiment/imitation.py
       - floodrl/experiment/methods.py
+      - floodrl/experiment/planner_hint.py
       - floodrl/experiment/prior_channels.py
       - floodrl/experiment/prior_model.py
       - floodrl/experiment/resume.py
@@ -226,6 +227,7 @@ stages:
       - floodrl/experiment/evaluate.py
       - floodrl/experiment/headline.py
       - floodrl/experiment/methods.py
+      - floodrl/experiment/planner_hint.py
       - floodrl/experiment/prior_channels.py
       - floodrl/experiment/prior_model.py
       - floodrl/experiment/replay.py
@@ -313,6 +315,7 @@ stages:
       - floodrl/experiment/figures_style.py
       - floodrl/experiment/headline.py
       - floodrl/experiment/methods.py
+      - floodrl/experiment/planner_hint.py
       - floodrl/experiment/prior_channels.py
       - floodrl/experiment/prior_model.py
       - floodrl/experiment/replay.py

@@ -32,6 +32,7 @@ stages:
       - floodrl/experiment/group_relative.py
       - floodrl/experiment/imitation.py
       - floodrl/experiment/methods.py
+      - floodrl/experiment/planner_hint.py
       - floodrl/experiment/prior_channels.py
       - floodrl/experiment/prior_model.py
       - floodrl/experiment/resume.py
