@@ -34,7 +34,7 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 import torch.nn.functional as F
-from stable_baselines3.common.policies import MultiInputActorCriticPolicy
+from stable_baselines3.common.policies import BasePolicy, MultiInputActorCriticPolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
@@ -404,9 +404,13 @@ class FleetPolicy(MultiInputActorCriticPolicy):
         return self.action_dist.proba_distribution(action_logits=logits)  # type: ignore[call-arg]
 
     def get_distribution(self, obs: dict[str, th.Tensor]) -> Any:  # type: ignore[override]
-        """The action distribution of a batch (what ``predict`` samples or takes the mode of)."""
-        latent_pi = self.mlp_extractor.forward_actor(self.extract_features(obs))
-        return self._distribution(latent_pi, obs)
+        """The action distribution of a batch (what ``predict`` samples or takes the mode of):
+        SB3's, through SB3's preprocessing; with ``β · hint`` on the logits of a residual
+        policy."""
+        if not self.hint_logit:
+            return super().get_distribution(obs)
+        features = BasePolicy.extract_features(self, obs, self.pi_features_extractor)
+        return self._distribution(self.mlp_extractor.forward_actor(features), obs)
 
     def evaluate_actions(self, obs: dict[str, th.Tensor],  # type: ignore[override]
                          actions: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor | None]:
