@@ -33,8 +33,11 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
 from floodrl.planners.base import Planner
+from floodrl.policy.extractors import HINT_KEY
 
-HINT_KEY = "hint"
+__all__ = ["HINT_KEY", "HintVecEnv", "HintedAgent", "HintedFactory", "hint_space", "one_hot",
+           "sim_bank", "with_hint"]
+
 N_ACTIONS = 3
 
 
@@ -48,16 +51,17 @@ def hint_space(space: spaces.Dict) -> spaces.Dict:
 
 
 def one_hot(actions: NDArray[np.integer]) -> NDArray[np.uint8]:
-    """``(B, N)`` actions in {0, 1, 2} as ``(B, 3N)`` uint8 one-hots, drone-major."""
+    """``(..., N)`` actions in {0, 1, 2} as ``(..., 3N)`` uint8 one-hots, drone-major."""
     act = np.asarray(actions, np.int64)
-    out = np.zeros((act.shape[0], act.shape[1], N_ACTIONS), np.uint8)
-    np.put_along_axis(out, act[..., None], 1, axis=2)
-    return out.reshape(act.shape[0], -1)
+    out = np.zeros((*act.shape, N_ACTIONS), np.uint8)
+    np.put_along_axis(out, act[..., None], 1, axis=-1)
+    return out.reshape(*act.shape[:-1], -1)
 
 
 def with_hint(planner: Planner[Any], obs: dict[str, NDArray[Any]],
-              episode_start: NDArray[np.bool_]) -> dict[str, NDArray[Any]]:
-    """The batch ``obs`` with the planner's advice (:data:`HINT_KEY`) for this decision.
+              episode_start: NDArray[np.bool_] | None) -> dict[str, NDArray[Any]]:
+    """``obs`` (one observation or a batch) with the planner's advice (:data:`HINT_KEY`) for
+    this decision; ``episode_start`` as for :meth:`~floodrl.planners.base.Planner.predict`.
 
     The planner advances its per-env record by one decision (the poses tell it what was flown),
     so call this exactly once per decision of each env, in order.
@@ -119,18 +123,9 @@ class HintedAgent:
     def predict(self, observation: dict[str, NDArray[Any]], state: Any = None,
                 episode_start: NDArray[np.bool_] | None = None,
                 deterministic: bool = True) -> tuple[NDArray[Any], Any]:
-        """The agent's actions ``(B, N)`` on the batch with the planner's advice added."""
-        vec = np.asarray(observation["vector"])
-        n_env = 1 if vec.ndim == 1 else vec.shape[0]
-        starts = (np.zeros(n_env, bool) if episode_start is None
-                  else np.asarray(episode_start, bool).reshape(n_env))
-        if vec.ndim == 1:
-            batch = {k: np.asarray(v)[None] for k, v in observation.items()}
-            hinted = with_hint(self.planner, batch, starts)
-            actions, out = self.agent.predict({k: v[0] for k, v in hinted.items()}, state,
-                                              episode_start, deterministic)
-            return actions, out
-        return self.agent.predict(with_hint(self.planner, observation, starts), state,
+        """The agent's actions (``(N,)`` or ``(B, N)``) on the observation (one or a batch)
+        with the planner's advice added."""
+        return self.agent.predict(with_hint(self.planner, observation, episode_start), state,
                                   episode_start, deterministic)  # type: ignore[no-any-return]
 
 
