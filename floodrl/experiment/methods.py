@@ -23,6 +23,7 @@ never reaches them.
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Protocol
@@ -143,12 +144,20 @@ class PriorMaps:
         model: The fitted prior.
         bank: The environments (:class:`~floodrl.sim.env.FleetCoverageEnv`) of one evaluation;
             env ``i``'s current tile is read from its simulator.
+        max_cached: Predicted maps kept (least recently used dropped first; 4 MB each at
+            1,000 × 1,000 px). The default, ``max(16, 2 × len(bank))``, holds every env's
+            current and previous tile, so memory does not grow with the tiles a long training
+            run draws.
     """
 
-    def __init__(self, model: PriorModel, bank: Sequence[Any]) -> None:
+    def __init__(self, model: PriorModel, bank: Sequence[Any], max_cached: int | None = None
+                 ) -> None:
         self.model = model
         self.bank = list(bank)
-        self._cache: dict[str, NDArray[np.float32]] = {}
+        self.max_cached = max(16, 2 * len(self.bank)) if max_cached is None else max_cached
+        if self.max_cached < 1:
+            raise ValueError(f"PriorMaps: max_cached must be >= 1, got {self.max_cached}")
+        self._cache: OrderedDict[str, NDArray[np.float32]] = OrderedDict()
 
     def tile_of(self, env_index: int) -> Tile:
         """The tile env ``env_index`` is playing."""
@@ -172,9 +181,14 @@ class PriorMaps:
         if tile.prior is not None:
             return np.ascontiguousarray(tile.prior, np.float32)  # a variant's is a view
         static = static_layers(tile)
-        if static.tile_id not in self._cache:
-            self._cache[static.tile_id] = self.model.predict_map(static)
-        return self._cache[static.tile_id]
+        if static.tile_id in self._cache:
+            self._cache.move_to_end(static.tile_id)
+            return self._cache[static.tile_id]
+        prior = self.model.predict_map(static)
+        self._cache[static.tile_id] = prior
+        if len(self._cache) > self.max_cached:
+            self._cache.popitem(last=False)
+        return prior
 
 
 def _map_size(bank: Sequence[Any]) -> tuple[float, float, float]:

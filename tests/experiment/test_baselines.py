@@ -109,3 +109,29 @@ def test_prior_maps_use_a_prior_the_tile_carries() -> None:
     env.reset(seed=0)
     maps = PriorMaps(_Unused(), [env])  # type: ignore[arg-type]
     np.testing.assert_array_equal(maps(0), tile.prior)
+
+
+def test_prior_maps_keep_a_bounded_cache() -> None:
+    """Without carried priors the predicted maps are cached, but only the most recent ones: a
+    long run over many tiles does not hold a map per tile."""
+    class _Counting:
+        calls: list[str] = []
+
+        def predict_map(self, static: object) -> np.ndarray:
+            self.calls.append(str(static.tile_id))  # type: ignore[attr-defined]
+            return np.zeros((4, 4), np.float32)
+
+    tiles = [dataclasses.replace(make_tile("empty", 300, s), tile_id=f"T{s}")
+             for s in range(4)]
+    env = FleetCoverageEnv(tiles)
+    model = _Counting()
+    maps = PriorMaps(model, [env], max_cached=2)  # type: ignore[arg-type]
+    for index in (0, 1, 0, 2, 1, 0):
+        env.sim.env_tile[0] = index
+        maps(0)
+    # T0 and T1 cached; T0 hit; T2 drops T1 (least recently used); T1 again drops T0; T0 again.
+    assert model.calls == ["T0", "T1", "T2", "T1", "T0"]
+    assert len(maps._cache) == 2
+    assert PriorMaps(model, [env] * 10).max_cached == 20  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="max_cached"):
+        PriorMaps(model, [env], max_cached=0)  # type: ignore[arg-type]
