@@ -7,9 +7,10 @@ Usage::
 Reads ``models/agent.zip`` and, where the train stage cloned a planner, ``models/clone.zip``
 (without unpickling), flies the validation tiles (never the test tiles) and writes
 ``reports/train/diagnosis.json`` (:mod:`floodrl.experiment.diagnose`), and prints it. Where
-``train.imitation`` names a teacher, the teacher (flown on ``models/prior.skops``) is flown too
-and labels both policies' flights (its validation metrics and their ``teacher_agreement``). Not
-a DVC stage: it adds validation flights that ``make repro`` does not need.
+``train.imitation`` names a teacher, or the agent is a residual policy over the planner
+(``policy.hint_logit``), the greedy planner (flown on ``models/prior.skops``) is flown too and
+labels both policies' flights (its validation metrics and their ``teacher_agreement``). Not a
+DVC stage: it adds validation flights that ``make repro`` does not need.
 """
 
 from __future__ import annotations
@@ -23,10 +24,10 @@ from floodrl import paths
 from floodrl.cli import USER_ERRORS, error_line
 from floodrl.config import load_params
 from floodrl.experiment.diagnose import diagnose
-from floodrl.experiment.methods import agent_method, imitation_teacher
+from floodrl.experiment.methods import agent_method, greedy_factory
+from floodrl.experiment.planner_hint import HintedFactory
 from floodrl.experiment.prior_channels import context_tiles
 from floodrl.experiment.prior_model import PriorModel
-from floodrl.experiment.rollout import LoadedAgent
 from floodrl.experiment.stage_inputs import load_split
 from floodrl.experiment.train import validation_tiles
 from floodrl.io import write_atomic
@@ -51,12 +52,11 @@ def main(argv: list[str] | None = None) -> int:
         agent = agent_method(root / paths.MODEL, params, tiles)
         clone = (agent_method(root / paths.CLONE, params, tiles)
                  if (root / paths.CLONE).is_file() else None)
-        if not isinstance(agent, LoadedAgent) or not isinstance(clone, LoadedAgent | None):
-            raise ValueError(f"{root / paths.MODEL}: the diagnosis does not fly residual "
-                             "policies over the planner (policy.hint_logit) yet")
         teacher = None
-        if params.train.imitation != "none" and (root / paths.PRIOR).is_file():
-            teacher = imitation_teacher(params, [], tiles, PriorModel.load(root / paths.PRIOR))
+        if (root / paths.PRIOR).is_file() and (params.train.imitation != "none"
+                                                or isinstance(agent, HintedFactory)):
+            # The cloned teacher, or the planner whose advice a residual policy corrects.
+            teacher = greedy_factory(PriorModel.load(root / paths.PRIOR), params)
         report = diagnose(agent, clone, tiles, params, n_seeds, teacher)
     except USER_ERRORS as error:
         print(f"error: {error_line(error)}", file=sys.stderr)

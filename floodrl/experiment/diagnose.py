@@ -21,12 +21,19 @@ holds the teacher's own validation metrics and, per policy, ``teacher_agreement`
 where its action is the one the teacher takes in that state, the teacher labelling along as in
 DAgger. The cloning's fit accuracy is measured on the states it was fitted on; this is the
 accuracy on states it was not, so the two apart say whether the clone generalises.
+
+A residual policy over the planner (``policy.hint_logit``: a
+:class:`~floodrl.experiment.planner_hint.HintedFactory`, the agent and its step-0 model alike)
+is diagnosed on the observations it flies on: at every decision a planner of the probe's own
+gives the advice once, and the agent's and the clone's distributions are both read on that
+advised observation.
 """
 
 from __future__ import annotations
 
+import copy
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -34,6 +41,7 @@ import torch as th
 from numpy.typing import NDArray
 
 from floodrl.config import Params
+from floodrl.experiment.planner_hint import HintedFactory, with_hint
 from floodrl.experiment.rollout import LoadedAgent, MethodFactory, Predictor, controller_for
 from floodrl.experiment.validation import validate
 from floodrl.tile import Tile
@@ -41,18 +49,49 @@ from floodrl.tile import Tile
 # The metrics of a validation row kept in the diagnosis.
 KEPT = ("discovery", "coverage", "episode_return", "crash_rate", "shield_rate")
 
+# A policy diagnosed: a loaded agent, or a residual policy over the planner (its factory).
+Policy = LoadedAgent | HintedFactory
+PlannerFor = Callable[[Sequence[Any]], Any]
+
+
+def _parts(policy: Policy) -> tuple[LoadedAgent, PlannerFor | None]:
+    """The network's agent and, for a residual policy, the factory of its advising planner."""
+    if isinstance(policy, HintedFactory):
+        return policy.agent, policy.planner_for
+    return policy, None
+
 
 class _Probe:
     """A controller that flies ``pilot`` and records, at every decision, the entropy of its
     action distribution and, with a ``reference``, ``KL(reference ‖ pilot)`` and whether the two
-    argmax actions differ (per drone)."""
+    argmax actions differ (per drone).
 
-    def __init__(self, pilot: LoadedAgent, reference: LoadedAgent | None = None) -> None:
+    With ``planner_for`` (residual policies) it is flown through :meth:`for_bank`, which gives
+    each bank of environments a planner whose advice both policies read; ``sample`` flies
+    sampled actions instead of the argmax ones ``validate`` asks for.
+    """
+
+    def __init__(self, pilot: LoadedAgent, reference: LoadedAgent | None = None,
+                 planner_for: PlannerFor | None = None, sample: bool = False) -> None:
         self.pilot = pilot
         self.reference = reference
+        self.planner_for = planner_for
+        self.planner: Any = None
+        self.sample = sample
         self.entropy: list[NDArray[np.float64]] = []
         self.kl: list[NDArray[np.float64]] = []
         self.differ: list[NDArray[np.bool_]] = []
+
+    def for_bank(self, bank: Sequence[Any]) -> _Probe:
+        """This probe (the same records) with a planner of its own for ``bank``."""
+        view = copy.copy(self)  # shallow: the record lists are shared
+        view.planner = self.planner_for(bank) if self.planner_for is not None else None
+        return view
+
+    @property
+    def flown(self) -> Predictor | MethodFactory:
+        """What ``validate`` flies: the probe, or its per-bank factory for residual policies."""
+        return self.for_bank if self.planner_for is not None else self
 
     def _categoricals(self, agent: LoadedAgent, observation: dict[str, NDArray[Any]]
                       ) -> list[th.distributions.Categorical]:
@@ -65,6 +104,8 @@ class _Probe:
                 episode_start: NDArray[np.bool_] | None = None,
                 deterministic: bool = True) -> tuple[NDArray[Any], Any]:
         """``pilot``'s actions ``(B, N)``; the statistics of this batch are recorded."""
+        if self.planner is not None:  # once per decision: the planner advances its record
+            observation = with_hint(self.planner, observation, episode_start)
         with th.no_grad():
             own = self._categoricals(self.pilot, observation)
             self.entropy.append(th.stack([c.entropy() for c in own], 1).double().numpy())
@@ -76,7 +117,8 @@ class _Probe:
                 self.differ.append(th.stack([r.probs.argmax(-1) != c.probs.argmax(-1)
                                              for r, c in zip(ref, own, strict=True)], 1)
                                    .numpy())
-        return self.pilot.predict(observation, state, episode_start, deterministic)
+        return self.pilot.predict(observation, state, episode_start,
+                                  deterministic and not self.sample)
 
 
 class _Labelled:
@@ -134,39 +176,29 @@ def _kept(row: dict[str, float]) -> dict[str, float]:
     return {k: round(float(row[k]), 4) for k in KEPT if k in row}
 
 
-def policy_diagnosis(agent: LoadedAgent, val_tiles: Sequence[Tile], params: Params,
+def policy_diagnosis(policy: Policy, val_tiles: Sequence[Tile], params: Params,
                      n_seeds: int) -> dict[str, Any]:
     """``argmax`` and ``sampled`` validation metrics and the mean ``entropy`` (nats per drone
     and decision) of one policy on ``val_tiles`` (``n_seeds`` episodes per tile each)."""
-    probe = _Probe(agent)
-    argmax = validate(probe, val_tiles, params, n_seeds)
+    agent, planner_for = _parts(policy)
+    probe = _Probe(agent, planner_for=planner_for)
+    argmax = validate(probe.flown, val_tiles, params, n_seeds)
     th.manual_seed(0)  # the sampled flights are reproducible
-    sampled = validate(_Sampled(agent), val_tiles, params, n_seeds)
+    sampled = validate(_Probe(agent, planner_for=planner_for, sample=True).flown, val_tiles,
+                       params, n_seeds)
     return {"argmax": _kept(argmax), "sampled": _kept(sampled),
             "entropy": round(_mean(probe.entropy), 4)}
 
 
-class _Sampled:
-    """``agent`` flown with sampled actions (``validate`` asks for argmax ones)."""
-
-    def __init__(self, agent: LoadedAgent) -> None:
-        self.agent = agent
-
-    def predict(self, observation: dict[str, NDArray[Any]], state: Any = None,
-                episode_start: NDArray[np.bool_] | None = None,
-                deterministic: bool = True) -> tuple[NDArray[Any], Any]:
-        """Sampled actions ``(B, N)``."""
-        return self.agent.predict(observation, state, episode_start, deterministic=False)
-
-
-def diagnose(agent: LoadedAgent, clone: LoadedAgent | None, val_tiles: Sequence[Tile],
+def diagnose(agent: Policy, clone: Policy | None, val_tiles: Sequence[Tile],
              params: Params, n_seeds: int, teacher: MethodFactory | None = None
              ) -> dict[str, Any]:
     """The diagnosis of the module docstring.
 
     Args:
-        agent: The kept agent.
-        clone: Its start (the behaviour clone), or None where training started from scratch.
+        agent: The kept agent (a loaded agent, or a residual policy over the planner).
+        clone: Its start (the behaviour clone, or the residual policy at step 0), or None where
+            training started from scratch; a residual policy where the agent is one.
         val_tiles: The tiles flown (the validation tiles, variants included).
         params: All parameters (environment sections, spawn).
         n_seeds: Episodes per tile for each flight (validation seeds ``0 … n−1``).
@@ -176,13 +208,20 @@ def diagnose(agent: LoadedAgent, clone: LoadedAgent | None, val_tiles: Sequence[
     Returns:
         ``{"agent": {...}, "clone": {...}, "kl_clone_to_agent": float, "argmax_differs":
         float, "n_episodes": int}`` (``clone`` and the KL keys only with a clone).
+
+    Raises:
+        ValueError: If only one of ``agent`` and ``clone`` is a residual policy.
     """
+    pilot, planner_for = _parts(agent)
+    if clone is not None and isinstance(clone, HintedFactory) != (planner_for is not None):
+        raise ValueError("diagnose: the agent and its clone must both be residual policies "
+                         "over the planner (policy.hint_logit) or neither")
     out: dict[str, Any] = {"n_episodes": len(val_tiles) * n_seeds,
                            "agent": policy_diagnosis(agent, val_tiles, params, n_seeds)}
     if clone is not None:
         out["clone"] = policy_diagnosis(clone, val_tiles, params, n_seeds)
-        probe = _Probe(agent, reference=clone)
-        validate(probe, val_tiles, params, n_seeds)
+        probe = _Probe(pilot, reference=_parts(clone)[0], planner_for=planner_for)
+        validate(probe.flown, val_tiles, params, n_seeds)
         out["kl_clone_to_agent"] = round(_mean(probe.kl), 5)
         out["argmax_differs"] = round(_mean(probe.differ), 4)
     if teacher is not None:

@@ -12,6 +12,7 @@ import torch as th
 
 from floodrl.config import Greedy, Params
 from floodrl.experiment.diagnose import diagnose, teacher_agreement
+from floodrl.experiment.planner_hint import HintedFactory, hint_space
 from floodrl.experiment.rollout import LoadedAgent
 from floodrl.planners.greedy import GreedyPlanner
 from floodrl.policy import FleetPolicy, policy_kwargs
@@ -95,3 +96,39 @@ def test_the_diagnosis_with_a_teacher_reports_its_flight_and_each_agreement(
     assert report["agent"]["teacher_agreement"] == report["clone"]["teacher_agreement"]
     assert 0.0 <= report["agent"]["teacher_agreement"] < 1.0
     assert "teacher" not in diagnose(clone, clone, tiles, _params(), n_seeds=1)
+
+
+def _residual(tiles: list[Tile], seed: int, beta: float, head: float = 0.0) -> HintedFactory:
+    """A residual policy over ``_greedy`` (logits ``beta · hint`` plus an action head whose
+    weights are ``head`` times random ones: 0 is the policy at step 0)."""
+    params = _params()
+    env = FleetCoverageEnv(tiles, fleet=params.fleet, sensor=params.sensor,
+                           observation=params.observation, reward=params.reward,
+                           spawn=params.spawn)
+    th.manual_seed(seed)
+    policy = FleetPolicy(hint_space(env.observation_space), env.action_space,  # type: ignore[arg-type]
+                         lambda _: 0.0, **policy_kwargs("fast", hint_logit=beta))
+    with th.no_grad():
+        policy.action_net.weight.normal_().mul_(head)
+    policy.set_training_mode(False)
+    return HintedFactory(LoadedAgent(policy), _greedy)
+
+
+def test_a_residual_policy_is_diagnosed_on_the_advised_observations(tiles: list[Tile]) -> None:
+    # At step 0 the residual's argmax is the planner's action: it agrees with the planner at
+    # every decision, and against itself it has no drift.
+    start = _residual(tiles, 0, beta=4.0)
+    report = diagnose(start, start, tiles, _params(), n_seeds=1, teacher=_greedy)
+    assert report["agent"]["teacher_agreement"] == 1.0
+    assert report["agent"]["argmax"] == report["teacher"]["argmax"]
+    assert report["kl_clone_to_agent"] == pytest.approx(0.0, abs=1e-9)
+    expected = -(math.exp(4) * 4 - math.log(math.exp(4) + 2) * (math.exp(4) + 2)) / (
+        math.exp(4) + 2)  # the entropy of softmax(4, 0, 0)
+    assert report["agent"]["entropy"] == pytest.approx(expected, rel=1e-3)
+    # A correction that outweighs the advice drifts from the start and leaves the planner.
+    moved = _residual(tiles, 1, beta=0.5, head=50.0)
+    report = diagnose(moved, start, tiles, _params(), n_seeds=1, teacher=_greedy)
+    assert report["kl_clone_to_agent"] > 0.0 and report["argmax_differs"] > 0.0
+    assert report["agent"]["teacher_agreement"] < 1.0
+    with pytest.raises(ValueError, match="both be residual policies"):
+        diagnose(moved, _agent(tiles, 0), tiles, _params(), n_seeds=1)
