@@ -20,7 +20,7 @@ tile resampled by a bootstrap: the variants of one tile are not independent).
 Usage::
 
     python scripts/planner_bounds.py --root DIR [--n-seeds N] [--runs greedy,oracle,depth=5]
-        [--out FOLDER]
+        [--split val|train] [--max-tiles N] [--out FOLDER]
 
 ``DIR`` is a repository whose ``tiles`` and ``train`` stages have run (``data/tiles/val.zarr``,
 ``models/prior.skops``). Prints one line per run and writes ``summary.json``, ``per_tile.csv``,
@@ -150,6 +150,11 @@ def main() -> None:
     parser.add_argument("--root", type=Path, required=True)
     parser.add_argument("--n-seeds", type=int, default=None)
     parser.add_argument("--runs", default="greedy,oracle,depth=5,beam=16")
+    parser.add_argument("--split", default="val", choices=("val", "train"),
+                        help="tiles flown: the validation split, or training tiles (to pick "
+                             "settings on tiles the validation does not hold)")
+    parser.add_argument("--max-tiles", type=int, default=None,
+                        help="fly only the first N tiles with damage of the split")
     parser.add_argument("--out", type=Path, default=None,
                         help="folder written (default: DIR/reports/planner_bounds)")
     args = parser.parse_args()
@@ -157,12 +162,16 @@ def main() -> None:
     params = load_params(root / "params.yaml")
     n_seeds = params.train.eval_seeds if args.n_seeds is None else args.n_seeds
     prior = PriorModel.load(root / paths.PRIOR)
-    tiles = validation_tiles(context_tiles(load_split(params, root, "val"), params.observation,
-                                           root / paths.PRIOR), params)
+    split = load_split(params, root, args.split)
+    if args.max_tiles is not None:
+        grade = params.reward.target_min_grade
+        split = [t for t in split if (t.damage >= grade).any()][:args.max_tiles]
+    tiles = validation_tiles(context_tiles(split, params.observation, root / paths.PRIOR),
+                             params)
     runs = args.runs.split(",")
     if runs[0] != "greedy":
         runs = ["greedy", *[r for r in runs if r != "greedy"]]
-    print(f"{len(tiles)} validation tiles (variants included) x {n_seeds} seeds", flush=True)
+    print(f"{len(tiles)} {args.split} tiles (variants included) x {n_seeds} seeds", flush=True)
     frames = []
     seconds = {}
     for run in runs:
@@ -183,7 +192,7 @@ def main() -> None:
     # Variants of one tile and the seeds on it are correlated: a tile is the unit resampled.
     episodes["source"] = episodes["tile_id"].str.split("~").str[0]
     per_tile = episodes.groupby(["method", "source"])[["discovery", "coverage"]].mean()
-    out: dict[str, Any] = {"n_tiles": len(tiles), "n_seeds": n_seeds,
+    out: dict[str, Any] = {"split": args.split, "n_tiles": len(tiles), "n_seeds": n_seeds,
                            "source_tiles_with_damage": int(
                                per_tile.loc["greedy"]["discovery"].notna().sum()),
                            "runs": {}}
