@@ -53,9 +53,10 @@ def main(argv: list[str] | None = None) -> int:
         clone = (agent_method(root / paths.CLONE, params, tiles)
                  if (root / paths.CLONE).is_file() else None)
         teacher = None
-        if (root / paths.PRIOR).is_file() and (params.train.imitation != "none"
-                                                or isinstance(agent, HintedFactory)):
-            # The cloned teacher, or the planner whose advice a residual policy corrects.
+        if isinstance(agent, HintedFactory):
+            # The planner whose advice the residual policy corrects, on the prior already read.
+            teacher = agent.planner_for
+        elif params.train.imitation != "none" and (root / paths.PRIOR).is_file():
             teacher = greedy_factory(PriorModel.load(root / paths.PRIOR), params)
         report = diagnose(agent, clone, tiles, params, n_seeds, teacher)
     except USER_ERRORS as error:

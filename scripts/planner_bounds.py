@@ -44,7 +44,7 @@ from scipy.ndimage import gaussian_filter
 
 from floodrl import paths
 from floodrl.config import Params, load_params
-from floodrl.experiment.methods import PriorMaps
+from floodrl.experiment.methods import PriorMaps, greedy_factory
 from floodrl.experiment.prior_channels import context_tiles
 from floodrl.experiment.prior_model import PriorModel
 from floodrl.experiment.rollout import run_episodes
@@ -76,18 +76,18 @@ class OracleMaps(PriorMaps):
 
 def factory(prior: PriorModel, params: Params, oracle: bool, blur_px: float = 0.0,
             **search: Any) -> Any:
-    """A bank factory of the greedy planner with ``search`` overrides of ``baselines.greedy``,
-    on the oracle's map (blurred by ``blur_px``) instead of the prior when ``oracle``."""
-    cfg = dataclasses.replace(params.baselines.greedy, **search)
+    """The bank factory ``evaluate`` uses for the greedy planner, with ``search`` overrides of
+    ``baselines.greedy``, and on the oracle's map (blurred by ``blur_px``) when ``oracle``."""
+    greedy = dataclasses.replace(params.baselines.greedy, **search)
+    make_greedy = greedy_factory(prior, dataclasses.replace(
+        params, baselines=dataclasses.replace(params.baselines, greedy=greedy)))
+    if not oracle:
+        return make_greedy
 
     def make(bank: Any) -> GreedyPlanner:
-        sim = bank[0].sim
-        maps = (OracleMaps(prior, bank, params.reward.target_min_grade, blur_px) if oracle
-                else PriorMaps(prior, bank))
-        planner = GreedyPlanner(params.fleet, params.sensor, params.observation,
-                                (float(sim.map_w), float(sim.map_h)), cfg, maps, float(sim.res),
-                                params.reward.target_min_grade)
-        planner.warmup()
+        planner = make_greedy(bank)
+        assert isinstance(planner, GreedyPlanner)
+        planner.prior_for = OracleMaps(prior, bank, params.reward.target_min_grade, blur_px)
         return planner
 
     return make
