@@ -47,17 +47,20 @@ def main(argv: list[str] | None = None) -> int:
         n_seeds = params.train.eval_seeds if args.n_seeds is None else args.n_seeds
         if n_seeds < 1:
             raise ValueError(f"--n-seeds: must be ≥ 1, got {n_seeds}")
+        prior = (PriorModel.load(root / paths.PRIOR) if (root / paths.PRIOR).is_file()
+                 else None)
         tiles = validation_tiles(context_tiles(load_split(params, root, "val"),
-                                               params.observation, root / paths.PRIOR), params)
-        agent = agent_method(root / paths.MODEL, params, tiles)
-        clone = (agent_method(root / paths.CLONE, params, tiles)
+                                               params.observation, root / paths.PRIOR, prior),
+                                 params)
+        agent = agent_method(root / paths.MODEL, params, tiles, prior)
+        clone = (agent_method(root / paths.CLONE, params, tiles, prior)
                  if (root / paths.CLONE).is_file() else None)
         teacher = None
         if isinstance(agent, HintedFactory):
             # The planner whose advice the residual policy corrects, on the prior already read.
             teacher = agent.planner_for
-        elif params.train.imitation != "none" and (root / paths.PRIOR).is_file():
-            teacher = greedy_factory(PriorModel.load(root / paths.PRIOR), params)
+        elif params.train.imitation != "none" and prior is not None:
+            teacher = greedy_factory(prior, params)
         report = diagnose(agent, clone, tiles, params, n_seeds, teacher)
     except USER_ERRORS as error:
         print(f"error: {error_line(error)}", file=sys.stderr)

@@ -72,7 +72,8 @@ def evaluate_methods(params: Params, root: Path, tiles: Sequence[Tile],
                      seeds: Sequence[int] | None = None,
                      fit_baselines_now: bool = True,
                      baselines_dir: Path | None = None,
-                     progress: bool = False) -> EpisodeTable:
+                     progress: bool = False,
+                     prior: PriorModel | None = None) -> EpisodeTable:
     """The agent (``models/agent.zip``), its cloned start (``models/clone.zip``, when
     ``train.imitation`` clones a planner), the Lawnmower and the ``baselines.methods`` on
     ``tiles``, all in the same env instances.
@@ -90,12 +91,17 @@ def evaluate_methods(params: Params, root: Path, tiles: Sequence[Tile],
         baselines_dir: Where fitted baselines are saved (default ``models/baselines``; the
             evaluate stage passes its staged path, :class:`floodrl.io.OutputSet`).
         progress: Show a progress bar over the episodes (methods × tiles × seeds, stderr).
+        prior: The train stage's prior (``models/prior.skops``) already read; read here when
+            None and the file exists.
 
     Raises:
         ModelFileError: If the model is missing, corrupt or made for another environment.
     """
-    tiles = context_tiles(tiles, params.observation, root / paths.PRIOR)
-    agent = agent_method(root / paths.MODEL, params, tiles)
+    # Read once: the context channels, a residual policy's planner and the baselines share it.
+    if prior is None and (root / paths.PRIOR).is_file():
+        prior = PriorModel.load(root / paths.PRIOR)
+    tiles = context_tiles(tiles, params.observation, root / paths.PRIOR, prior)
+    agent = agent_method(root / paths.MODEL, params, tiles, prior)
     if seeds is None:
         seeds = [params.evaluate.seed + k for k in range(params.evaluate.n_seeds)]
     classes = tile_classes(root) if (root / paths.TILE_INDEX).exists() else {}
@@ -107,13 +113,11 @@ def evaluate_methods(params: Params, root: Path, tiles: Sequence[Tile],
             and (root / paths.CLONE).is_file()):
         # The agent's start (a clone, or the planner itself under a residual at zero), so
         # that what training after it added can be measured.
-        methods[CLONE] = agent_method(root / paths.CLONE, params, tiles)
+        methods[CLONE] = agent_method(root / paths.CLONE, params, tiles, prior)
     if params.baselines.methods:
         if fit_baselines_now:
             # Fitted on the training tiles only; validation tiles only score the prior.
             # The train stage's prior when there is one (the agent's context channels show it).
-            prior = (PriorModel.load(root / paths.PRIOR) if (root / paths.PRIOR).is_file()
-                     else None)
             artifacts = fit_baselines(load_split(params, root, "train"),
                                       load_split(params, root, "val"), params, prior=prior)
             artifacts.save(baselines_dir or root / paths.BASELINES_DIR)

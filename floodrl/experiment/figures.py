@@ -47,6 +47,7 @@ from floodrl.experiment.figures_style import (
 )
 from floodrl.experiment.methods import AGENT, LAWNMOWER, agent_method
 from floodrl.experiment.prior_channels import context_tiles
+from floodrl.experiment.prior_model import PriorModel
 from floodrl.experiment.stage_inputs import ENV_SECTIONS, load_split, sections
 from floodrl.experiment.stats import summarize
 from floodrl.experiment.tracking import log_artifacts, stage_run
@@ -269,8 +270,10 @@ def run_figures(params: Params, root: Path, progress: bool = True) -> dict[str, 
         root: Repository root.
         progress: Show a progress bar over the figures (stderr).
     """
+    # Read once for the context channels, the episode and the GIF.
+    prior = PriorModel.load(root / paths.PRIOR) if (root / paths.PRIOR).is_file() else None
     tiles = context_tiles(load_split(params, root, "test"), params.observation,
-                          root / paths.PRIOR)
+                          root / paths.PRIOR, prior)
     logged = sections(params, (*ENV_SECTIONS, "figures", "evaluate"))
     files = {key: paths.FIGURES_DIR / name for key, name in paths.FIGURE_FILES.items()}
     for needed in (paths.EPISODES, paths.DISCOVERY_CURVE):
@@ -290,7 +293,8 @@ def run_figures(params: Params, root: Path, progress: bool = True) -> dict[str, 
             def fly() -> None:
                 flown["table"] = evaluate_methods(params, root, [tile],
                                                   keep_trajectories=[(tile.tile_id, seed)],
-                                                  seeds=[seed], fit_baselines_now=False)
+                                                  seeds=[seed], fit_baselines_now=False,
+                                                  prior=prior)
 
             def fig6() -> None:
                 table = flown["table"]
@@ -317,7 +321,7 @@ def run_figures(params: Params, root: Path, progress: bool = True) -> dict[str, 
                     labels=labels)),
                 ("fig6", fig6),
                 ("gif", lambda: episode_gif(
-                    tile, agent_method(root / paths.MODEL, params, [tile]), params, seed,
+                    tile, agent_method(root / paths.MODEL, params, [tile], prior), params, seed,
                     out["gif"], params.figures.gif_fps, params.figures.gif_every,
                     label=labels[AGENT])),
             ]

@@ -83,8 +83,8 @@ class FittedBaselines(Protocol):
         ...
 
 
-def agent_method(model_path: Path, params: Params, tiles: Sequence[Tile]
-                 ) -> LoadedAgent | HintedFactory:
+def agent_method(model_path: Path, params: Params, tiles: Sequence[Tile],
+                 prior: PriorModel | None = None) -> LoadedAgent | HintedFactory:
     """The trained agent at ``model_path``, read for the environment it will fly (nothing in
     the file is unpickled, see :func:`~floodrl.experiment.rollout.load_agent`).
 
@@ -93,6 +93,8 @@ def agent_method(model_path: Path, params: Params, tiles: Sequence[Tile]
         params: All parameters (the environment sections build the probe env; ``baselines``
             the planner of a residual policy).
         tiles: The tiles to fly; the first one builds a probe env with ``spawn.test``.
+        prior: The prior saved beside the model, already read (a residual policy's planner
+            uses it); read from ``prior.skops`` beside the model when None and needed.
 
     Returns:
         The loaded model (a :class:`~floodrl.experiment.rollout.Predictor`), or for a residual
@@ -107,6 +109,8 @@ def agent_method(model_path: Path, params: Params, tiles: Sequence[Tile]
     agent = load_agent(model_path, probe_env(params, tiles))
     if not agent.policy.hint_logit:
         return agent
+    if prior is not None:
+        return HintedFactory(agent, greedy_factory(prior, params))
     prior_path = Path(model_path).parent / paths.PRIOR.name
     try:
         prior = PriorModel.load(prior_path)

@@ -71,16 +71,18 @@ def attach_prior_lazily(tiles: LazyTiles, model: PriorModel) -> LazyTiles:
     return tiles.with_prepare(prepare)
 
 
-def context_tiles(tiles: Sequence[Tile], observation: Observation, prior_path: Path
-                  ) -> list[Tile]:
+def context_tiles(tiles: Sequence[Tile], observation: Observation, prior_path: Path,
+                  prior: PriorModel | None = None) -> list[Tile]:
     """``tiles`` ready for ``observation``: unchanged without context channels, else with the
-    prior saved at ``prior_path`` attached.
+    prior saved at ``prior_path`` attached (``prior``, when given, is that file already read).
 
     Raises:
         ValueError: If the context channels are on and the prior file is missing or corrupt.
     """
     if not uses_context(observation):
         return list(tiles)
+    if prior is not None:
+        return attach_prior(tiles, prior)
     if not Path(prior_path).is_file():
         raise ValueError(f"{prior_path}: prior model file not found; "
                          "observation.context_window_m needs the train stage's prior "

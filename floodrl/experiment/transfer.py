@@ -256,9 +256,9 @@ def run_transfer(params: Params, root: Path, tiles_dir: Path, out_dir: Path,
     seeds = [params.evaluate.seed + k for k in range(params.evaluate.n_seeds)]
     prior_path = root / paths.PRIOR
     train_prior = PriorModel.load(prior_path) if prior_path.is_file() else None
-    flown = context_tiles(target.test, params.observation, prior_path)
+    flown = context_tiles(target.test, params.observation, prior_path, train_prior)
     methods: dict[str, Predictor | MethodFactory] = {
-        AGENT: agent_method(root / paths.MODEL, params, flown),
+        AGENT: agent_method(root / paths.MODEL, params, flown, train_prior),
         LAWNMOWER: lawnmower_factory(params, flown[0].size_m[1]),
     }
     baselines_source = "none"

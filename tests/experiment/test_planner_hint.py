@@ -163,6 +163,8 @@ def test_a_residual_policy_starts_as_the_planner_and_flies_from_its_file(tmp_pat
     (models / "prior.skops").unlink()
     with pytest.raises(ValueError, match="prior.skops"):
         agent_method(models / "agent.zip", params, val)
+    # A prior already read is used as it is: no file is needed.
+    assert callable(agent_method(models / "agent.zip", params, val, prior))
 
 
 def test_a_residual_policy_refuses_imitation_and_a_missing_planner(tmp_path: Path) -> None:
