@@ -172,6 +172,18 @@ def _mean(chunks: Sequence[NDArray[Any]]) -> float:
     return float(np.concatenate([c.ravel() for c in chunks]).mean()) if chunks else math.nan
 
 
+def same_weights(a: LoadedAgent, b: LoadedAgent) -> bool:
+    """Whether two loaded agents hold the same network (the same policy class and residual
+    weight ``hint_logit``, every tensor of their state equal): then they fly alike, and the
+    diagnosis flies one of them."""
+    if type(a.policy) is not type(b.policy) or (
+            getattr(a.policy, "hint_logit", 0.0) != getattr(b.policy, "hint_logit", 0.0)):
+        return False
+    left, right = a.policy.state_dict(), b.policy.state_dict()
+    return left.keys() == right.keys() and all(
+        left[k].shape == right[k].shape and th.equal(left[k], right[k]) for k in left)
+
+
 def _kept(row: dict[str, float]) -> dict[str, float]:
     return {k: round(float(row[k]), 4) for k in KEPT if k in row}
 
@@ -207,7 +219,9 @@ def diagnose(agent: Policy, clone: Policy | None, val_tiles: Sequence[Tile],
 
     Returns:
         ``{"agent": {...}, "clone": {...}, "kl_clone_to_agent": float, "argmax_differs":
-        float, "n_episodes": int}`` (``clone`` and the KL keys only with a clone).
+        float, "clone_is_agent": bool, "n_episodes": int}`` (``clone`` and the keys after it
+        only with a clone; where the two hold the same weights the clone's figures are the
+        agent's, copied).
 
     Raises:
         ValueError: If only one of ``agent`` and ``clone`` is a residual policy.
@@ -218,16 +232,26 @@ def diagnose(agent: Policy, clone: Policy | None, val_tiles: Sequence[Tile],
                          "over the planner (policy.hint_logit) or neither")
     out: dict[str, Any] = {"n_episodes": len(val_tiles) * n_seeds,
                            "agent": policy_diagnosis(agent, val_tiles, params, n_seeds)}
+    # Where the kept agent is its step-0 model (best_step 0) the clone's figures are the
+    # agent's: they are copied, not flown again.
+    same = clone is not None and same_weights(pilot, _parts(clone)[0])
     if clone is not None:
-        out["clone"] = policy_diagnosis(clone, val_tiles, params, n_seeds)
-        probe = _Probe(pilot, reference=_parts(clone)[0], planner_for=planner_for)
-        validate(probe.flown, val_tiles, params, n_seeds)
-        out["kl_clone_to_agent"] = round(_mean(probe.kl), 5)
-        out["argmax_differs"] = round(_mean(probe.differ), 4)
+        if same:
+            out["clone"] = copy.deepcopy(out["agent"])
+            out["kl_clone_to_agent"], out["argmax_differs"] = 0.0, 0.0
+        else:
+            out["clone"] = policy_diagnosis(clone, val_tiles, params, n_seeds)
+            probe = _Probe(pilot, reference=_parts(clone)[0], planner_for=planner_for)
+            validate(probe.flown, val_tiles, params, n_seeds)
+            out["kl_clone_to_agent"] = round(_mean(probe.kl), 5)
+            out["argmax_differs"] = round(_mean(probe.differ), 4)
+        out["clone_is_agent"] = same
     if teacher is not None:
         out["teacher"] = {"argmax": _kept(validate(teacher, val_tiles, params, n_seeds))}
-        for name, policy in (("agent", agent), ("clone", clone)):
-            if policy is not None:
-                out[name]["teacher_agreement"] = round(
-                    teacher_agreement(policy, teacher, val_tiles, params, n_seeds), 4)
+        out["agent"]["teacher_agreement"] = round(
+            teacher_agreement(agent, teacher, val_tiles, params, n_seeds), 4)
+        if clone is not None:
+            out["clone"]["teacher_agreement"] = (
+                out["agent"]["teacher_agreement"] if same else round(
+                    teacher_agreement(clone, teacher, val_tiles, params, n_seeds), 4))
     return out

@@ -11,7 +11,7 @@ import pytest
 import torch as th
 
 from floodrl.config import Greedy, Params
-from floodrl.experiment.diagnose import diagnose, teacher_agreement
+from floodrl.experiment.diagnose import diagnose, same_weights, teacher_agreement
 from floodrl.experiment.planner_hint import HintedFactory, hint_space
 from floodrl.experiment.rollout import LoadedAgent
 from floodrl.planners.greedy import GreedyPlanner
@@ -52,7 +52,7 @@ def test_a_policy_against_itself_has_no_drift(tiles: list[Tile]) -> None:
     report = diagnose(agent, agent, tiles, _params(), n_seeds=2)
     assert report["kl_clone_to_agent"] == pytest.approx(0.0, abs=1e-9)
     assert report["argmax_differs"] == 0.0
-    assert report["agent"] == report["clone"]
+    assert report["agent"] == report["clone"] and report["clone_is_agent"]
     assert report["n_episodes"] == 2
     for flight in ("argmax", "sampled"):
         assert 0.0 <= report["agent"][flight]["coverage"] <= 1.0
@@ -63,9 +63,19 @@ def test_drift_and_entropy_follow_the_weights(tiles: list[Tile]) -> None:
     clone = _agent(tiles, 0)
     other = _agent(tiles, 1, scale=50.0)  # other weights, sharpened logits
     report = diagnose(other, clone, tiles, _params(), n_seeds=1)
+    assert not report["clone_is_agent"]
     assert report["kl_clone_to_agent"] > 0.0
     assert report["agent"]["entropy"] < report["clone"]["entropy"]
     assert "clone" not in diagnose(other, None, tiles, _params(), n_seeds=1)
+
+
+def test_same_weights_tells_a_kept_step_0_model_from_a_trained_one(tiles: list[Tile]) -> None:
+    # Two loads of one network (agent.zip and clone.zip where best_step is 0) are the same;
+    # other weights, or the same weights under another residual weight, are not.
+    assert same_weights(_agent(tiles, 0), _agent(tiles, 0))
+    assert not same_weights(_agent(tiles, 0), _agent(tiles, 1))
+    assert same_weights(_residual(tiles, 0, 4.0).agent, _residual(tiles, 0, 4.0).agent)
+    assert not same_weights(_residual(tiles, 0, 4.0).agent, _residual(tiles, 0, 2.0).agent)
 
 
 def _greedy(bank: Sequence[Any]) -> GreedyPlanner:
