@@ -11,6 +11,12 @@ test tiles:
   by a Gaussian of ``S`` pixels. It reads the hidden damage, so it measures what a better map
   could give this search; it is not a method, and not a bound on every method (a 0/1 map gives
   the short search no pull towards targets beyond its horizon);
+* ``density+density_m=R``: the prior rescaled, at every pixel, by the **true** local
+  surprise ``(D + a) / (E + a)`` over a ``2R``-metre square around it (``D`` true target
+  pixels, ``E`` their prior expectation, ``a`` = ``update_strength``), the form of the
+  planner's own update by revealed damage but as if the whole tile were revealed. It bounds
+  what any posterior that rescales the prior by the local density of damage at that scale
+  could give, however well it inferred the density from the camera;
 * ``depth=D``, ``beam=B``: the planner with a deeper or wider search on the ordinary prior
   (what more search could give).
 
@@ -40,7 +46,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 from numpy.typing import NDArray
-from scipy.ndimage import gaussian_filter
+from scipy.ndimage import gaussian_filter, uniform_filter
 
 from floodrl import paths
 from floodrl.config import Params, load_params
@@ -74,32 +80,65 @@ class OracleMaps(PriorMaps):
         return target.astype(np.float32)
 
 
+class DensityOracleMaps(PriorMaps):
+    """The prior times the true local surprise ``(D + a) / (E + a)`` over a square of
+    ``2 · radius_px + 1`` pixels (``D`` true target pixels, ``E`` the prior's sum, ``a``
+    pixels of pseudo-count), clipped to [0, 1]: the prior as the whole tile's damage density
+    at that scale would correct it. Reads the hidden damage, so only a bound."""
+
+    def __init__(self, model: PriorModel, bank: Any, min_grade: int, radius_px: int,
+                 strength: float) -> None:
+        super().__init__(model, bank)
+        self.min_grade = min_grade
+        self.radius_px = radius_px
+        self.strength = strength
+
+    def __call__(self, env_index: int) -> NDArray[np.float32]:
+        prior = super().__call__(env_index).astype(np.float64)
+        target = (np.asarray(self.tile_of(env_index).damage) >= self.min_grade)
+        size = 2 * self.radius_px + 1
+        area = float(size * size)  # uniform_filter gives means; sums = means × area
+        found = uniform_filter(target.astype(np.float64), size, mode="constant") * area
+        expected = uniform_filter(prior, size, mode="constant") * area
+        ratio = (found + self.strength) / (expected + self.strength)
+        return np.clip(prior * ratio, 0.0, 1.0).astype(np.float32)
+
+
 def factory(prior: PriorModel, params: Params, oracle: bool, blur_px: float = 0.0,
-            **search: Any) -> Any:
+            density_m: float = 0.0, **search: Any) -> Any:
     """The bank factory ``evaluate`` uses for the greedy planner, with ``search`` overrides of
-    ``baselines.greedy``, and on the oracle's map (blurred by ``blur_px``) when ``oracle``."""
+    ``baselines.greedy``, and on the oracle's map (blurred by ``blur_px``) when ``oracle``, or
+    on the prior rescaled by the true density over ``density_m`` metres when that is > 0."""
     greedy = dataclasses.replace(params.baselines.greedy, **search)
     make_greedy = greedy_factory(prior, dataclasses.replace(
         params, baselines=dataclasses.replace(params.baselines, greedy=greedy)))
-    if not oracle:
+    if not oracle and density_m <= 0:
         return make_greedy
+    grade = params.reward.target_min_grade
 
     def make(bank: Any) -> GreedyPlanner:
         planner = make_greedy(bank)
         assert isinstance(planner, GreedyPlanner)
-        planner.prior_for = OracleMaps(prior, bank, params.reward.target_min_grade, blur_px)
+        if oracle:
+            planner.prior_for = OracleMaps(prior, bank, grade, blur_px)
+        else:
+            radius_px = max(1, int(round(density_m / float(bank[0].sim.res))))
+            planner.prior_for = DensityOracleMaps(
+                prior, bank, grade, radius_px, float(params.baselines.greedy.update_strength))
         return planner
 
     return make
 
 
 def parse_run(text: str) -> tuple[bool, dict[str, Any]]:
-    """``greedy`` or ``oracle``, then ``+key=value`` search overrides (``depth=5``,
-    ``oracle+depth=5``; a bare ``key=value`` is the greedy planner; ``blur_px=S`` blurs the
-    oracle's map)."""
+    """``greedy``, ``oracle`` or ``density``, then ``+key=value`` search overrides
+    (``depth=5``, ``oracle+depth=5``; a bare ``key=value`` is the greedy planner;
+    ``blur_px=S`` blurs the oracle's map; ``density`` needs ``density_m=R``)."""
     parts = text.split("+")
     oracle = parts[0] == "oracle"
-    if parts[0] in ("greedy", "oracle"):
+    if parts[0] == "density" and not any(p.startswith("density_m=") for p in parts):
+        raise SystemExit(f"planner_bounds: run {text!r}: density needs +density_m=R (metres)")
+    if parts[0] in ("greedy", "oracle", "density"):
         parts = parts[1:]
     updates: dict[str, Any] = {}
     for part in parts:
