@@ -26,8 +26,7 @@ from floodrl.config import load_params
 from floodrl.experiment.diagnose import diagnose
 from floodrl.experiment.methods import agent_method, greedy_factory
 from floodrl.experiment.planner_hint import HintedFactory
-from floodrl.experiment.prior_channels import context_tiles
-from floodrl.experiment.prior_model import PriorModel
+from floodrl.experiment.prior_channels import context_tiles, saved_prior
 from floodrl.experiment.stage_inputs import load_split
 from floodrl.experiment.train import validation_tiles
 from floodrl.io import write_atomic
@@ -47,8 +46,7 @@ def main(argv: list[str] | None = None) -> int:
         n_seeds = params.train.eval_seeds if args.n_seeds is None else args.n_seeds
         if n_seeds < 1:
             raise ValueError(f"--n-seeds: must be ≥ 1, got {n_seeds}")
-        prior = (PriorModel.load(root / paths.PRIOR) if (root / paths.PRIOR).is_file()
-                 else None)
+        prior = saved_prior(root)
         tiles = validation_tiles(context_tiles(load_split(params, root, "val"),
                                                params.observation, root / paths.PRIOR, prior),
                                  params)

@@ -205,7 +205,7 @@ def main() -> None:
     if args.max_tiles is not None:
         grade = params.reward.target_min_grade
         split = [t for t in split if (t.damage >= grade).any()][:args.max_tiles]
-    tiles = validation_tiles(context_tiles(split, params.observation, root / paths.PRIOR),
+    tiles = validation_tiles(context_tiles(split, params.observation, root / paths.PRIOR, prior),
                              params)
     runs = args.runs.split(",")
     if runs[0] != "greedy":

@@ -39,7 +39,7 @@ from floodrl.experiment.methods import (
     baseline_methods,
     lawnmower_factory,
 )
-from floodrl.experiment.prior_channels import context_tiles
+from floodrl.experiment.prior_channels import context_tiles, saved_prior
 from floodrl.experiment.prior_model import PriorModel
 from floodrl.experiment.replay import add_adaptation
 from floodrl.experiment.rollout import EpisodeTable, run_episodes
@@ -98,8 +98,8 @@ def evaluate_methods(params: Params, root: Path, tiles: Sequence[Tile],
         ModelFileError: If the model is missing, corrupt or made for another environment.
     """
     # Read once: the context channels, a residual policy's planner and the baselines share it.
-    if prior is None and (root / paths.PRIOR).is_file():
-        prior = PriorModel.load(root / paths.PRIOR)
+    if prior is None:
+        prior = saved_prior(root)
     tiles = context_tiles(tiles, params.observation, root / paths.PRIOR, prior)
     agent = agent_method(root / paths.MODEL, params, tiles, prior)
     if seeds is None:

@@ -46,8 +46,7 @@ from floodrl.experiment.figures_style import (
     write_no_dem,
 )
 from floodrl.experiment.methods import AGENT, LAWNMOWER, agent_method
-from floodrl.experiment.prior_channels import context_tiles
-from floodrl.experiment.prior_model import PriorModel
+from floodrl.experiment.prior_channels import context_tiles, saved_prior
 from floodrl.experiment.stage_inputs import ENV_SECTIONS, load_split, sections
 from floodrl.experiment.stats import summarize
 from floodrl.experiment.tracking import log_artifacts, stage_run
@@ -271,7 +270,7 @@ def run_figures(params: Params, root: Path, progress: bool = True) -> dict[str, 
         progress: Show a progress bar over the figures (stderr).
     """
     # Read once for the context channels, the episode and the GIF.
-    prior = PriorModel.load(root / paths.PRIOR) if (root / paths.PRIOR).is_file() else None
+    prior = saved_prior(root)
     tiles = context_tiles(load_split(params, root, "test"), params.observation,
                           root / paths.PRIOR, prior)
     logged = sections(params, (*ENV_SECTIONS, "figures", "evaluate"))

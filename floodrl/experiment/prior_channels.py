@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from floodrl import paths
 from floodrl.config import Observation, Params
 from floodrl.experiment.prior_model import PriorModel, fit_prior_model, static_layers
 from floodrl.geo.tiles import LazyTiles
@@ -69,6 +70,17 @@ def attach_prior_lazily(tiles: LazyTiles, model: PriorModel) -> LazyTiles:
         return dataclasses.replace(tile, prior=model.predict_map(static_layers(tile)))
 
     return tiles.with_prepare(prepare)
+
+
+def saved_prior(root: Path) -> PriorModel | None:
+    """The train stage's prior of the repository at ``root`` (``models/prior.skops``), or None
+    where it has not been written.
+
+    Raises:
+        ValueError: If the file is there but corrupt or holds untrusted types.
+    """
+    path = Path(root) / paths.PRIOR
+    return PriorModel.load(path) if path.is_file() else None
 
 
 def context_tiles(tiles: Sequence[Tile], observation: Observation, prior_path: Path,

@@ -46,7 +46,7 @@ from floodrl.experiment.methods import (
     baseline_methods,
     lawnmower_factory,
 )
-from floodrl.experiment.prior_channels import attach_prior, context_tiles, fit_prior
+from floodrl.experiment.prior_channels import attach_prior, context_tiles, fit_prior, saved_prior
 from floodrl.experiment.prior_model import PriorModel, evaluate_prior
 from floodrl.experiment.replay import add_adaptation
 from floodrl.experiment.rollout import MethodFactory, Predictor, run_episodes
@@ -255,7 +255,7 @@ def run_transfer(params: Params, root: Path, tiles_dir: Path, out_dir: Path,
     target = read_target_store(tiles_dir, params)
     seeds = [params.evaluate.seed + k for k in range(params.evaluate.n_seeds)]
     prior_path = root / paths.PRIOR
-    train_prior = PriorModel.load(prior_path) if prior_path.is_file() else None
+    train_prior = saved_prior(root)
     flown = context_tiles(target.test, params.observation, prior_path, train_prior)
     methods: dict[str, Predictor | MethodFactory] = {
         AGENT: agent_method(root / paths.MODEL, params, flown, train_prior),
