@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.floodrl-installed
 
-.PHONY: repro test install lint vega
+.PHONY: repro real test install lint vega
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -18,6 +18,10 @@ install: $(STAMP)
 repro: $(STAMP)
 	-$(MAKE) --no-print-directory vega
 	PATH="$(abspath $(BIN)):$$PATH" $(BIN)/dvc repro
+
+# The real benchmark on ../shared/data (after `make repro`; one "skipped" line without the data).
+real: $(STAMP)
+	$(BIN)/python -m pipeline.real
 
 lint: $(STAMP)
 	$(BIN)/ruff check floodrl pipeline tests benchmarks scripts

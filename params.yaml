@@ -34,6 +34,17 @@ data:
       #   dvc exp run -S data.synthetic.world.n_scenes=60 -S data.synthetic.world.columns=10
       #     -S tiles.val.important=10 -S tiles.val.empty=4
       #     -S tiles.test.important=25 -S tiles.test.empty=10
+    realism:                     # as uncertain as a real event (calibrated on ../shared/data statistics)
+      dem_res_m: 90.0            # the DEM seen: true terrain averaged over 90 m cells (SRTM-like) ...
+      dem_noise_m: 4.0           # ... with this error per cell (m); the flood uses the true terrain
+      dem_void_share: 0.25       # no DEM along the west or east edge, this share of the width
+      building_block_km: 2       # OSM building layer drawn per 2 km block: complete, partial, none
+      buildings_complete: 0.4
+      buildings_partial: 0.25    # holds partial_keep of the buildings; the rest of the blocks none
+      partial_keep: 0.5
+      damage_field_m: 120.0      # hidden correlated damage field (debris, flow paths): wavelength
+      damage_field_sd: 1.5       #   and sd in logits; fitted to the real 50-100 m clustering
+      velocity_w: 0.5            # damage grade from depth x velocity proxy (0 = depth alone)
   ahr2021:
     products:                    # EMS vector packages; add AOIs here
       - name: EMSR517_AOI15_GRA_PRODUCT_r1_RTP01_v1
@@ -217,12 +228,13 @@ baselines:                       # baselines that know what the agent knows (fit
   seed: 0                        # prior sampling and the fixed-pattern search
   prior:                         # per-pixel damage probability from the static layers
     model: hgb                   # hgb (HistGradientBoosting) | logistic
-    samples_per_stratum: 3000    # pixels drawn per (tile, infra class, damaged?) stratum, weighted back
+    samples_per_stratum: 1500    # pixels drawn per (tile, infra class, damaged?) stratum, weighted back
     max_samples: 2000000         # at most this many in all (fewer per stratum above 83 tiles)
     density_radii_m: [50.0, 150.0]  # building-density windows (half-side, m)
     calibration: isotonic        # isotonic (out-of-fold, folds by tile) | none
-    max_iter: 150
+    max_iter: 80
     cap_distance_m: 1000.0
+    unknown_copies: true         # also fit each tile as if its building layer were unknown (no OSM)
   fixed_pattern:                 # best open-loop plan on the training tiles (cross-entropy search)
     iterations: 40
     population: 96

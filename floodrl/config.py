@@ -184,6 +184,51 @@ def _require(condition: bool, key: str, problem: str) -> None:
         raise PydanticCustomError("config", "{problem}", {"key": key, "problem": problem})
 
 
+@_section("data.synthetic.realism")
+class SyntheticRealism:
+    """What makes the synthetic world as uncertain as a real event (each knob 0 = off).
+
+    The flood is computed on the true terrain; the DEM the files hold (what the agent and the
+    prior see) is that terrain seen as real DEMs are: averaged over ``dem_res_m`` cells, with
+    an error per cell and a void band. Damage follows flow intensity (depth × a velocity proxy
+    from the distance to the channel and the valley's constriction) plus a hidden spatially
+    correlated field (debris, flow paths) that no input shows. The building layer (OSM) is
+    complete, partial or missing per block, and the OSM file declares where it is known.
+
+    Attributes:
+        dem_res_m: Cell of the written DEM, metres (0 = the exact terrain on the 1″ grid).
+        dem_noise_m: Standard deviation of the written DEM's error per cell, metres.
+        dem_void_share: Share of the AOI's width, along its west or east edge, without DEM.
+        building_block_km: Side of the blocks whose building layer is drawn, whole kilometres.
+        buildings_complete: Share of blocks whose OSM holds every building.
+        buildings_partial: Share of blocks whose OSM holds ``partial_keep`` of them (the rest
+            of the blocks hold none: the building layer is unknown there).
+        partial_keep: Share of buildings a partial block holds.
+        damage_field_m: Wavelength of the hidden damage field, metres.
+        damage_field_sd: Its standard deviation, in logits of a building's damage probability
+            (and in units of the damage-grade score).
+        velocity_w: Weight of the flow intensity (depth × velocity proxy) in the grade score,
+            against depth alone (0 = depth only).
+    """
+
+    dem_res_m: NonNegativeFloat = 90.0
+    dem_noise_m: NonNegativeFloat = 4.0
+    dem_void_share: Annotated[Float, Field(ge=0, le=0.9)] = 0.25
+    building_block_km: PositiveInt = 2
+    buildings_complete: Fraction = 0.4
+    buildings_partial: Fraction = 0.25
+    partial_keep: Fraction = 0.5
+    damage_field_m: PositiveFloat = 120.0
+    damage_field_sd: NonNegativeFloat = 1.5
+    velocity_w: Fraction = 0.5
+
+    @model_validator(mode="after")
+    def _shares(self) -> Self:
+        _require(self.buildings_complete + self.buildings_partial <= 1.0, "buildings_partial",
+                 "buildings_complete + buildings_partial must be <= 1")
+        return self
+
+
 @_section("data.synthetic.world")
 class SyntheticWorld:
     """A world of many distinct valley scenes in one AOI (issue 12); off by default.
@@ -250,6 +295,7 @@ class SyntheticData:
         n_farms: Scattered farmsteads (at most 50 per km²).
         flood_height_m: Water level above the river channel, metres, in (0, 50].
         world: Many scenes in one AOI instead of the single valley (``world.n_scenes > 1``).
+        realism: The observed DEM, building-layer availability and damage process.
     """
 
     width_km: Annotated[Float, Field(ge=1)] = 8.0
@@ -258,6 +304,7 @@ class SyntheticData:
     n_farms: NonNegativeInt = 40
     flood_height_m: Annotated[Float, Field(gt=0, le=50)] = 4.0
     world: SyntheticWorld = field(default_factory=SyntheticWorld)
+    realism: SyntheticRealism = field(default_factory=SyntheticRealism)
 
     @model_validator(mode="after")
     def _fits(self) -> Self:
@@ -973,15 +1020,24 @@ class PriorMap:
         calibration: ``isotonic`` (on out-of-fold predictions, folds grouped by tile) or ``none``.
         max_iter: Boosting iterations (``hgb``) or solver iterations (``logistic``).
         cap_distance_m: Distances to water, roads and buildings are clipped to this.
+        unknown_copies: Each training tile whose building layer is known is also sampled as if
+            it were unknown (building band erased, ``building_known`` 0), so the prior learns
+            what the other layers say where nobody mapped the buildings (a real AOI without
+            OSM) from every tile, not only from the few the world leaves unmapped.
+        exclude_features: Feature columns the prior does not use (names of
+            :func:`floodrl.experiment.prior_model.feature_names`, e.g. the fine terrain
+            features a 90 m DEM cannot resolve).
     """
 
     model: PriorModel = "hgb"
-    samples_per_stratum: Annotated[Int, Field(ge=10)] = 3000
+    samples_per_stratum: Annotated[Int, Field(ge=10)] = 1500
     max_samples: Annotated[Int, Field(ge=1000)] = 2_000_000
     density_radii_m: list[PositiveFloat] = field(default_factory=lambda: [50.0, 150.0])
     calibration: Calibration = "isotonic"
-    max_iter: PositiveInt = 150
+    max_iter: PositiveInt = 80
     cap_distance_m: PositiveFloat = 1000.0
+    unknown_copies: Bool = True
+    exclude_features: list[Str] = field(default_factory=list)
 
 
 @_section("baselines.fixed_pattern")

@@ -10,6 +10,9 @@ order). All layers are ``uint8``; the encodings are:
 * ``damage`` — building damage grade of the fused target footprints: 0 none, 1 possibly
   damaged, 2 damaged, 3 destroyed.
 * ``aoi`` — 1 inside the EMS area of interest (assessed area), else 0.
+* ``known`` (optional) — 1 where the building layer is known (inside the extent the OSM source
+  describes), 0 where it is unknown: there a tile without buildings in ``infra`` is a tile whose
+  buildings nobody mapped, not a tile without buildings. Absent (None): known everywhere.
 """
 
 from __future__ import annotations
@@ -42,6 +45,8 @@ class Tile:
         resolution_m: Pixel size in metres.
         origin_xy: ``(x_west, y_north)`` of the tile in the projected CRS, metres.
         dem_m: Optional ``(H, W)`` float32 terrain height in metres.
+        known: Optional ``(H, W)`` uint8 building-layer mask in {0, 1} (1 = the building layer
+            is known there); None = known everywhere.
         prior: Optional ``(H, W)`` float32 probability that a pixel is a damage target, from a
             model of the static layers fitted on the training tiles
             (:func:`floodrl.experiment.prior_channels.attach_prior`); the geodata pipeline never
@@ -58,6 +63,13 @@ class Tile:
     origin_xy: tuple[float, float] = (0.0, 0.0)
     dem_m: NDArray[np.float32] | None = field(default=None, repr=False)
     prior: NDArray[np.float32] | None = field(default=None, repr=False)
+    known: NDArray[np.uint8] | None = field(default=None, repr=False)
+
+    def known_mask(self) -> NDArray[np.uint8]:
+        """``(H, W)`` uint8 building-layer mask: ``known``, or all ones where it is absent."""
+        if self.known is None:
+            return np.ones(self.shape, np.uint8)
+        return self.known
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -93,6 +105,9 @@ class Tile:
             raise ValueError(f"tile {self.tile_id}: layer damage has grades above 3")
         if int(self.flood.max(initial=0)) > 1:
             raise ValueError(f"tile {self.tile_id}: layer flood is not a 0/1 mask")
+        if self.known is not None and (self.known.shape != shape or self.known.dtype != np.uint8
+                                       or int(self.known.max(initial=0)) > 1):
+            raise ValueError(f"tile {self.tile_id}: layer known is not a {shape} uint8 0/1 mask")
 
 
 # ---- dihedral variants as views ------------------------------------------------------------------
@@ -143,6 +158,7 @@ def variant(tile: Tile, k: int) -> Tile:
         aoi=turn_view(tile.aoi, k), resolution_m=tile.resolution_m, origin_xy=tile.origin_xy,
         dem_m=None if tile.dem_m is None else turn_view(tile.dem_m, k),
         prior=None if tile.prior is None else turn_view(tile.prior, k),
+        known=None if tile.known is None else turn_view(tile.known, k),
         source=tile, k=k,
     )
 
@@ -153,7 +169,7 @@ def source_of(tile: Tile) -> tuple[Tile, int]:
     if not isinstance(tile, TileVariant) or tile.source is None or not 0 < tile.k < 8:
         return tile, 0
     src = tile.source
-    pairs = [(getattr(tile, name), getattr(src, name)) for name in (*LAYERS, "prior")]
+    pairs = [(getattr(tile, name), getattr(src, name)) for name in (*LAYERS, "prior", "known")]
     for mine, theirs in pairs:
         if (mine is None) != (theirs is None) or (
                 mine is not None and not np.may_share_memory(mine, theirs)):

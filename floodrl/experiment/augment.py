@@ -44,7 +44,8 @@ def dihedral(tile: Tile, k: int) -> Tile:
 
     arrays = {name: np.ascontiguousarray(getattr(turned, name)) for name in LAYERS}
     return Tile(tile_id=turned.tile_id, **arrays, resolution_m=tile.resolution_m,
-                origin_xy=tile.origin_xy, dem_m=own(turned.dem_m), prior=own(turned.prior))
+                origin_xy=tile.origin_xy, dem_m=own(turned.dem_m), prior=own(turned.prior),
+                known=own(turned.known))
 
 
 def augment(tiles: Sequence[Tile], mode: str) -> list[Tile]:

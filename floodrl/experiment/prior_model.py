@@ -1,11 +1,15 @@
-"""A per-pixel damage prior fitted on the static layers the agent sees (for the baselines).
+"""A per-pixel damage prior fitted on what responders have before take-off (for the baselines).
 
 The prior answers "how likely is this 2 m pixel to be a damaged building?" from what is known
 before a flight: the infrastructure class, the terrain, the height above the nearest water, the
-distances to water, roads and buildings and the local building density. It never looks at the
-pixel's position in the tile (that would fit where the generator puts damage, not why), nor at the
-flood or damage layers (those are revealed only by flying). The label is ``damage >=
-reward.target_min_grade``, the same targets the discovery rate counts.
+distances to water, roads and buildings and the local building density, the EMS flood extent
+(inside it or not, and the signed distance to its edge: the strongest real predictor, see
+``../shared/data/SOURCES.md``) and whether the building layer is known there at all (a pixel
+outside the OSM extent without a building is unmapped, not empty). It never looks at the pixel's
+position in the tile (that would fit where the generator puts damage, not why), nor at the damage
+layer (revealed only by flying). A DEM void (``dem_m`` 0, the stores' "no DEM") gives NaN terrain
+features. The label is ``damage >= reward.target_min_grade``, the same targets the discovery rate
+counts.
 
 The model is scikit-learn's ``HistGradientBoostingClassifier`` (or a logistic regression) fitted on
 a stratified sample of the training tiles' AOI pixels — per tile, infra class and label at most
@@ -23,6 +27,7 @@ on other tiles (the validation split).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import zipfile
@@ -53,7 +58,7 @@ N_STRATA = 2 * len(INFRA_CLASSES)  # per tile: infra class × damaged or not
 # trees of HistGradientBoostingClassifier and the dtype SimpleImputer keeps.
 TRUSTED_TYPES = ["sklearn.ensemble._hist_gradient_boosting.predictor.TreePredictor",
                  "numpy.dtype"]
-PRIOR_FORMAT = "floodrl-prior/1"
+PRIOR_FORMAT = "floodrl-prior/2"  # 2: flood-extent and building-known features
 
 
 def feature_names(config: PriorMap) -> tuple[str, ...]:
@@ -61,19 +66,38 @@ def feature_names(config: PriorMap) -> tuple[str, ...]:
     density = tuple(f"building_density_{int(round(r))}m" for r in config.density_radii_m)
     return ("is_background", "is_building", "is_road", "is_water", "dem", "dem_m_local",
             "height_above_water_m", "dist_water_m", "dist_road_m", "dist_building_m",
-            *density)
+            *density, "in_flood", "flood_edge_m", "building_known")
+
+
+# Monotone constraints of the gradient-boosting prior, by feature: damage never falls towards
+# and into the flood extent (what holds on every real event, whatever the world taught).
+MONOTONE = {"in_flood": 1, "flood_edge_m": -1}
+# Feature groups that may interact in the gradient-boosting prior (every group with
+# `building_known`); across groups its logit is additive. A world teaches how buildings, the
+# flood and the terrain each shift the odds, not one joint rule of them all, which carries to
+# an event whose mix of the three the world never drew (a dry building by the flood's edge).
+INTERACTION_GROUPS = (
+    ("is_background", "is_building", "is_road", "is_water", "dist_building_m",
+     "building_density_*"),
+    ("in_flood", "flood_edge_m"),
+    ("dem", "dem_m_local", "height_above_water_m", "dist_water_m"),
+    ("dist_road_m",),
+)
 
 
 @dataclass(frozen=True)
 class StaticLayers:
-    """What a planner may know of a tile before flying it: no flood, no damage.
+    """What a planner may know of a tile before flying it: the maps a responder holds (terrain,
+    infrastructure, the EMS flood extent, where the building layer is known); no damage.
 
     Attributes:
         tile_id: The tile's id.
         dem: ``(H, W)`` uint8 normalised terrain (0 = AOI minimum, 255 = AOI maximum).
         infra: ``(H, W)`` uint8 infrastructure bands (0, 84 buildings, 168 roads, 255 water).
         resolution_m: Pixel size, metres.
-        dem_m: Optional ``(H, W)`` float32 terrain height, metres.
+        dem_m: Optional ``(H, W)`` float32 terrain height, metres (0 = no DEM there).
+        flood: Optional ``(H, W)`` uint8 EMS flood extent in {0, 1} (None: no flood known).
+        known: Optional ``(H, W)`` uint8 building-layer mask in {0, 1} (None: known everywhere).
     """
 
     tile_id: str
@@ -81,6 +105,8 @@ class StaticLayers:
     infra: NDArray[np.uint8]
     resolution_m: float = 2.0
     dem_m: NDArray[np.float32] | None = field(default=None, repr=False)
+    flood: NDArray[np.uint8] | None = field(default=None, repr=False)
+    known: NDArray[np.uint8] | None = field(default=None, repr=False)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -89,9 +115,10 @@ class StaticLayers:
 
 
 def static_layers(tile: Tile) -> StaticLayers:
-    """The static layers of ``tile`` (drops flood, damage and aoi)."""
+    """The static layers of ``tile`` (drops damage and aoi)."""
     return StaticLayers(tile_id=tile.tile_id, dem=tile.dem, infra=tile.infra,
-                        resolution_m=float(tile.resolution_m), dem_m=tile.dem_m)
+                        resolution_m=float(tile.resolution_m), dem_m=tile.dem_m,
+                        flood=tile.flood, known=tile.known)
 
 
 def _distance_m(mask: NDArray[np.bool_], res: float, cap: float) -> NDArray[np.float32]:
@@ -108,10 +135,13 @@ def tile_features(layers: StaticLayers | Tile, config: PriorMap) -> NDArray[np.f
     Columns (:func:`feature_names`): one-hot infra class; ``dem`` (0..255, AOI-normalised);
     ``dem_m_local`` (terrain minus the tile's median, metres; the uint8 DEM stands in where no
     metric DEM exists); ``height_above_water_m`` (terrain minus the terrain at the nearest water
-    pixel; NaN on a tile without water); distances to water, roads and buildings in metres,
-    clipped to ``cap_distance_m`` (NaN where the tile has none); building density (fraction of
-    building pixels) in square windows of half-side ``density_radii_m``. NaN is a value the
-    gradient-boosting model handles natively; the logistic model imputes it.
+    pixel; NaN on a tile without water); the three terrain columns are NaN in a DEM void
+    (``dem_m`` 0); distances to water, roads and buildings in metres, clipped to
+    ``cap_distance_m`` (NaN where the tile has none); building density (fraction of building
+    pixels) in square windows of half-side ``density_radii_m``; ``in_flood`` (0/1, the EMS flood
+    extent); ``flood_edge_m`` (signed distance to the extent's edge, metres: positive outside,
+    negative inside, ``cap_distance_m`` on a tile without flood); ``building_known`` (0/1). NaN
+    is a value the gradient-boosting model handles natively; the logistic model imputes it.
 
     Raises:
         ValueError: If the layers differ in shape.
@@ -126,12 +156,16 @@ def tile_features(layers: StaticLayers | Tile, config: PriorMap) -> NDArray[np.f
     cap = float(config.cap_distance_m)
     height = (np.asarray(static.dem_m, np.float64) if static.dem_m is not None
               else dem.astype(np.float64))
+    void = (np.asarray(static.dem_m) <= 0.0) if static.dem_m is not None else None
+    if void is not None and void.any():
+        height = np.where(void, np.nan, height)
     water = infra == INFRA_WATER
     road = infra == INFRA_ROAD
     building = infra == INFRA_BUILDING
     columns: list[NDArray[Any]] = [infra == c for c in INFRA_CLASSES]
-    columns.append(dem.astype(np.float32))
-    columns.append((height - np.median(height)).astype(np.float32))
+    columns.append(np.where(void, np.nan, dem) if void is not None else dem.astype(np.float32))
+    median = np.nanmedian(height) if np.isfinite(height).any() else np.nan
+    columns.append((height - median).astype(np.float32))
     if water.any():
         _, (rows, cols) = ndimage.distance_transform_edt(~water, return_indices=True)
         columns.append((height - height[rows, cols]).astype(np.float32))
@@ -142,7 +176,26 @@ def tile_features(layers: StaticLayers | Tile, config: PriorMap) -> NDArray[np.f
     for radius in config.density_radii_m:
         size = max(1, 2 * int(round(radius / res)) + 1)
         columns.append(ndimage.uniform_filter(frac, size=size, mode="constant"))
+    flood = (np.asarray(static.flood) > 0 if static.flood is not None
+             else np.zeros(infra.shape, bool))
+    columns.append(flood)
+    columns.append(_signed_edge_m(flood, res, cap))
+    columns.append(np.ones(infra.shape, bool) if static.known is None
+                   else np.asarray(static.known) > 0)
     return np.stack([np.asarray(c, np.float32).ravel() for c in columns], axis=1)
+
+
+def _signed_edge_m(mask: NDArray[np.bool_], res: float, cap: float) -> NDArray[np.float32]:
+    """Signed distance to the edge of ``mask``, metres: positive outside (to the nearest mask
+    pixel), negative inside (to the nearest pixel outside), within ``±cap``; ``cap`` everywhere
+    without any mask pixel and ``-cap`` where all of the tile is inside."""
+    if not mask.any():
+        return np.full(mask.shape, cap, np.float32)
+    if mask.all():
+        return np.full(mask.shape, -cap, np.float32)
+    outside = ndimage.distance_transform_edt(~mask) * res
+    inside = ndimage.distance_transform_edt(mask) * res
+    return np.clip(np.where(mask, -inside, outside), -cap, cap).astype(np.float32)
 
 
 def damage_labels(tile: Tile, min_grade: int) -> NDArray[np.bool_]:
@@ -150,15 +203,24 @@ def damage_labels(tile: Tile, min_grade: int) -> NDArray[np.bool_]:
     return (tile.damage >= min_grade).ravel()
 
 
+def unmapped(layers: StaticLayers) -> StaticLayers:
+    """``layers`` as a source without buildings shows them: the building band erased to
+    background and the building layer unknown everywhere."""
+    infra = np.where(layers.infra == INFRA_BUILDING, 0, layers.infra).astype(np.uint8)
+    return dataclasses.replace(layers, infra=infra, known=np.zeros(layers.shape, np.uint8))
+
+
 def _sample_tile(tile: Tile, config: PriorMap, min_grade: int, rng: np.random.Generator,
-                 per_stratum: int) -> tuple[NDArray[np.float32], NDArray[np.bool_],
-                                            NDArray[np.float64]]:
+                 per_stratum: int, unknown: bool = False
+                 ) -> tuple[NDArray[np.float32], NDArray[np.bool_], NDArray[np.float64]]:
     """Stratified weighted sample of one tile's AOI pixels (at most ``per_stratum`` of each
-    stratum): features, labels, weights."""
-    feats = tile_features(tile, config)
+    stratum): features, labels, weights; with ``unknown``, of the tile as :func:`unmapped`
+    shows it."""
+    static = unmapped(static_layers(tile)) if unknown else static_layers(tile)
+    feats = tile_features(static, config)
     labels = damage_labels(tile, min_grade)
     inside = (tile.aoi > 0).ravel()
-    infra = tile.infra.ravel()
+    infra = static.infra.ravel()
     picks: list[NDArray[np.int64]] = []
     weights: list[NDArray[np.float64]] = []
     for c in INFRA_CLASSES:
@@ -177,15 +239,40 @@ def _sample_tile(tile: Tile, config: PriorMap, min_grade: int, rng: np.random.Ge
     return feats[index], labels[index], np.concatenate(weights)
 
 
-def _make_classifier(config: PriorMap, seed: int) -> Any:
+def _make_classifier(config: PriorMap, seed: int, columns: Sequence[int] | None = None) -> Any:
+    """The classifier of ``config.model``; ``columns`` (indices into :func:`feature_names`) are
+    the features it will see, in order, for the monotone constraints of :data:`MONOTONE`."""
     if config.model == "hgb":
-        # 63 bins: weighted binning costs per bin and the features need no finer split.
+        names = feature_names(config)
+        used = list(range(len(names)) if columns is None else columns)
+        monotone = [MONOTONE.get(names[i], 0) for i in used]
+        interaction = _interaction_sets([names[i] for i in used])
+        # 63 bins: weighted binning costs per bin and the features need no finer split. No early
+        # stopping: on a weighted sample this imbalanced, its held-out loss stops the fit after
+        # ~10 trees, long before the flood and building groups are learnt.
         return HistGradientBoostingClassifier(max_iter=config.max_iter, learning_rate=0.1,
+                                              early_stopping=False,
                                               max_bins=63, max_leaf_nodes=31,
                                               min_samples_leaf=40,
-                                              l2_regularization=1.0, random_state=seed)
+                                              l2_regularization=1.0, random_state=seed,
+                                              monotonic_cst=monotone if any(monotone) else None,
+                                              interaction_cst=interaction)
     return make_pipeline(SimpleImputer(strategy="median", keep_empty_features=True),
                          StandardScaler(), LogisticRegression(max_iter=config.max_iter))
+
+
+def _interaction_sets(names: Sequence[str]) -> list[set[int]]:
+    """:data:`INTERACTION_GROUPS` as sets of positions in ``names`` (each with
+    ``building_known``); a feature in no group forms a set of its own."""
+    def member(name: str, group: Sequence[str]) -> bool:
+        return any(name == g or (g.endswith("*") and name.startswith(g[:-1])) for g in group)
+
+    known = [i for i, n in enumerate(names) if n == "building_known"]
+    sets = [set(known) | {i for i, n in enumerate(names) if member(n, g)}
+            for g in INTERACTION_GROUPS]
+    grouped = set().union(*sets)
+    sets += [{i} for i in range(len(names)) if i not in grouped]
+    return [s for s in sets if s]
 
 
 def _fit(clf: Any, x: NDArray[np.float32], y: NDArray[np.bool_], w: NDArray[np.float64]) -> Any:
@@ -211,6 +298,8 @@ class PriorModel:
             :func:`fit_prior_model` with validation tiles, the validation metrics.
         columns: Feature columns the classifier uses (those not constant over the training
             sample; a constant column carries nothing), or None for all.
+        odds_scale: Factor on the classifier's odds that undoes the class balancing of its
+            fit, applied where there is no calibrator (the calibrator maps raw scores itself).
     """
 
     config: PriorMap
@@ -220,6 +309,7 @@ class PriorModel:
     train_tiles: list[str] = field(default_factory=list)
     report: dict[str, Any] = field(default_factory=dict)
     columns: list[int] | None = None
+    odds_scale: float = 1.0
 
     def predict_proba(self, features: NDArray[np.float32]) -> NDArray[np.float32]:
         """Calibrated damage probabilities of feature rows ``(M, F)`` -> ``(M,)`` float32."""
@@ -230,6 +320,8 @@ class PriorModel:
         raw = self.classifier.predict_proba(features)[:, 1]
         if self.calibrator is not None:
             raw = self.calibrator.predict(raw)
+        elif self.odds_scale != 1.0:
+            raw = raw * self.odds_scale / (raw * self.odds_scale + 1.0 - raw)
         return np.clip(raw, 0.0, 1.0).astype(np.float32)
 
     def predict_map(self, layers: StaticLayers | Tile) -> NDArray[np.float32]:
@@ -250,7 +342,8 @@ class PriorModel:
         meta = {"format": PRIOR_FORMAT, "config": as_dict(self.config),
                 "min_grade": int(self.min_grade), "train_tiles": list(self.train_tiles),
                 "report": self.report,
-                "columns": None if self.columns is None else [int(c) for c in self.columns]}
+                "columns": None if self.columns is None else [int(c) for c in self.columns],
+                "odds_scale": float(self.odds_scale)}
         payload = {"classifier": self.classifier, "calibrator": self.calibrator,
                    "meta": json.dumps(meta, default=_json_scalar)}
         with atomic_path(path) as tmp:
@@ -284,6 +377,7 @@ class PriorModel:
             config = from_dict(PriorMap, meta["config"], "baselines.prior")
             classifier, calibrator = payload["classifier"], payload["calibrator"]
             columns = meta["columns"]
+            odds_scale = float(meta.get("odds_scale", 1.0))
         except ValueError as error:
             if str(error).startswith(f"{path}:"):
                 raise
@@ -297,7 +391,8 @@ class PriorModel:
         return PriorModel(config=config, min_grade=int(meta["min_grade"]), classifier=classifier,
                           calibrator=calibrator, train_tiles=[str(t) for t in meta["train_tiles"]],
                           report=dict(meta["report"]),
-                          columns=None if columns is None else [int(c) for c in columns])
+                          columns=None if columns is None else [int(c) for c in columns],
+                          odds_scale=odds_scale)
 
 
 def _json_scalar(value: Any) -> Any:
@@ -333,17 +428,20 @@ def fit_prior_model(train_tiles: Sequence[Tile], config: PriorMap, min_grade: in
     if not train_tiles:
         raise ValueError("prior model: no training tiles")
     rng = np.random.default_rng(seed)
+    copies = 2 if config.unknown_copies else 1
     per_stratum = min(config.samples_per_stratum,
-                      max(1, config.max_samples // (N_STRATA * len(train_tiles))))
+                      max(1, config.max_samples // (N_STRATA * copies * len(train_tiles))))
     xs, ys, ws, groups = [], [], [], []
     ids: list[str] = []  # read once: the tiles may be read lazily from their store
     for g, tile in enumerate(train_tiles):
         ids.append(tile.tile_id)
-        x, y, w = _sample_tile(tile, config, min_grade, rng, per_stratum)
-        xs.append(x)
-        ys.append(y)
-        ws.append(w)
-        groups.append(np.full(len(y), g))
+        mapped = tile.known is None or bool(tile.known.any())
+        for unknown in (False, True)[:copies if mapped else 1]:
+            x, y, w = _sample_tile(tile, config, min_grade, rng, per_stratum, unknown)
+            xs.append(x)
+            ys.append(y)
+            ws.append(w)
+            groups.append(np.full(len(y), g))
     x_all = np.concatenate(xs)
     y_all = np.concatenate(ys)
     w_all = np.concatenate(ws)
@@ -353,10 +451,21 @@ def fit_prior_model(train_tiles: Sequence[Tile], config: PriorMap, min_grade: in
                          f"pixels (grade >= {min_grade}); got "
                          f"{int(y_all.sum())} damaged of {len(y_all)} sampled")
     names = feature_names(config)
-    columns = [i for i in range(x_all.shape[1]) if _varies(x_all[:, i])]
+    unknown = sorted(set(config.exclude_features) - set(names))
+    if unknown:
+        raise ValueError(f"baselines.prior.exclude_features: no feature {unknown[0]!r} "
+                         f"(features: {', '.join(names)})")
+    columns = [i for i in range(x_all.shape[1])
+               if _varies(x_all[:, i]) and names[i] not in config.exclude_features]
     if not columns:
         raise ValueError("prior model: every feature is constant over the training tiles")
     x_all = x_all[:, columns]
+    # The trees fit on class-balanced weights (mean 1): on the true balance (~1:300) the
+    # boosting's leaf values run away and a fit may collapse to a constant. The calibration
+    # (or, without one, `odds_scale`) maps back to the true probabilities.
+    balance = float(np.sum(w_all[~y_all]) / np.sum(w_all[y_all]))
+    w_fit = np.where(y_all, w_all * balance, w_all)
+    w_fit /= w_fit.mean()
     report: dict[str, Any] = {
         "n_train_tiles": len(train_tiles),
         "n_samples": int(len(y_all)),
@@ -383,17 +492,17 @@ def fit_prior_model(train_tiles: Sequence[Tile], config: PriorMap, min_grade: in
         oof = np.zeros(len(y_all))
         for k in range(n_folds):
             fit_mask = folds != k
-            clf = _fit(_make_classifier(config, seed), x_all[fit_mask], y_all[fit_mask],
-                       w_all[fit_mask])
+            clf = _fit(_make_classifier(config, seed, columns), x_all[fit_mask], y_all[fit_mask],
+                       w_fit[fit_mask])
             oof[~fit_mask] = clf.predict_proba(x_all[~fit_mask])[:, 1]
         calibrator = IsotonicRegression(y_min=0.0, y_max=1.0, out_of_bounds="clip")
         calibrator.fit(oof, y_all.astype(np.float64), sample_weight=w_all)
         report["oof_roc_auc"] = float(roc_auc_score(y_all, oof, sample_weight=w_all))
         report["calibration_folds"] = n_folds
-    classifier = _fit(_make_classifier(config, seed), x_all, y_all, w_all)
+    classifier = _fit(_make_classifier(config, seed, columns), x_all, y_all, w_fit)
     model = PriorModel(config=config, min_grade=min_grade, classifier=classifier,
                        calibrator=calibrator, train_tiles=ids,
-                       report=report, columns=columns)
+                       report=report, columns=columns, odds_scale=1.0 / balance)
     if val_tiles:
         model.report["val"] = evaluate_prior(model, val_tiles)
     return model

@@ -329,6 +329,10 @@ def build_tileset(
     steps.update()
     steps.set_postfix_str("flood")
     flood_canvas = burn(grid, [(vectors.flood, 1)])
+    # Where the building source describes the ground: outside it no building in `infra` means
+    # "nobody mapped one", which the prior must not read as "none there".
+    known_canvas = (burn(grid, [(vectors.osm_extent, 1)]) if vectors.osm_extent is not None
+                    else np.zeros(grid.shape, np.uint8))
     steps.update()
 
     steps.set_postfix_str("dem")
@@ -345,6 +349,7 @@ def build_tileset(
         "flood": cut_tiles(flood_canvas, grid, keep),
         "damage": cut_tiles(damage_canvas, grid, keep),
         "aoi": cut_tiles(aoi_canvas, grid, keep),
+        "known": cut_tiles(known_canvas, grid, keep),
     }
     inside = valid & (layers["aoi"] > 0)
     if dem is not None and inside.any():

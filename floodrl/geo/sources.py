@@ -9,7 +9,10 @@
   are buildings, tags or not (SpaceNet 8's OSM footprints carry only ``id`` and ``flooded``).
   Each source supplies the layers it has; :func:`load_sources` says which one gave which. The
   source's extent (the ``.osm`` ``<bounds>``, else the convex hull of its features) is kept, so
-  tiles outside it are not mistaken for tiles without buildings.
+  tiles outside it are not mistaken for tiles without buildings. A polygon file beside the OSM
+  file named ``<osm file name>.extent.geojson`` (e.g. ``city.osm.extent.geojson``), when present,
+  declares that extent instead: the area where the building layer is complete (kind
+  ``declared``; an extract whose buildings are mapped only in parts).
 * DEM: GeoTIFF (e.g. Copernicus GLO-30) or SRTM ``.hgt``, any CRS.
 
 Every reader returns GeoDataFrames in the target CRS and raises :class:`SourceError` with a
@@ -113,7 +116,8 @@ class OsmLayers:
         extent: The area the source describes, one polygon in the target CRS (metres), or None
             for a source with no feature and no bounds.
         extent_kind: How ``extent`` was found: ``"bounds"`` (the ``.osm`` ``<bounds>`` element)
-            or ``"hull"`` (convex hull of the features, for GeoJSON / GPKG / PBF).
+            or ``"hull"`` (convex hull of the features, for GeoJSON / GPKG / PBF), or
+            ``"declared"`` (the polygons of :func:`extent_sidecar`).
     """
 
     buildings: gpd.GeoDataFrame
@@ -637,12 +641,19 @@ def _hull(frame: gpd.GeoDataFrame) -> shapely.Geometry | None:
     return hull if shapely.area(hull) > 0 else None
 
 
+def extent_sidecar(path: Path) -> Path:
+    """Where the declared building extent of an OSM file lies: ``<name>.extent.geojson``
+    beside it (polygons, any CRS; absent = the ``<bounds>`` or the hull)."""
+    return path.with_name(path.name + ".extent.geojson")
+
+
 def read_osm(path: Path, crs: str) -> OsmLayers:
     """Read OSM buildings, highways and water from a local file.
 
     A layer with no ``building`` tag at all is read as a building layer (every polygon not
     tagged as water is a building; see :func:`_classify_osm`). The extent of the source is the
-    ``.osm`` ``<bounds>`` when the file has one, else the convex hull of its features.
+    ``.osm`` ``<bounds>`` when the file has one, else the convex hull of its features, unless
+    an :func:`extent_sidecar` declares it.
 
     Args:
         path: ``.osm`` / ``.osm.pbf`` (read with GDAL's OSM driver) or ``.gpkg`` / ``.geojson``
@@ -676,7 +687,13 @@ def read_osm(path: Path, crs: str) -> OsmLayers:
         raise SourceError(f"{path}: unsupported OSM format (use .osm, .osm.pbf, .gpkg, .geojson)")
     layers = _classify_osm(frame, crs)
     bounds = osm_xml_bounds(path) if name.endswith(".osm") else None
-    if bounds is not None:
+    sidecar = extent_sidecar(path)
+    if sidecar.exists():
+        declared = read_vector(sidecar, crs, "OSM building extent")
+        union = shapely.union_all(declared.geometry.values) if len(declared) else None
+        layers.extent = union if union is not None and shapely.area(union) > 0 else None
+        layers.extent_kind = "declared"
+    elif bounds is not None:
         layers.extent, layers.extent_kind = _bounds_polygon(bounds, crs), "bounds"
     else:
         layers.extent, layers.extent_kind = _hull(frame), "hull"

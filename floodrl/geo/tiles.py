@@ -75,7 +75,11 @@ LAYER_ATTRS: dict[str, dict[str, object]] = {
         "building damage grade", [0, 1, 2, 3], "none possibly_damaged damaged destroyed"
     ),
     "aoi": _flag_attrs("inside the EMS area of interest", [0, 1], "outside inside"),
+    "known": _flag_attrs("building layer known (inside the OSM source's extent)", [0, 1],
+                         "unknown known"),
 }
+# Layers a store may hold beside LAYERS (read where present).
+OPTIONAL_LAYERS = ("dem_m", "known")
 
 
 class TileSetError(ValueError):
@@ -409,15 +413,15 @@ def _open_checked(path: Path, expected_tile_px: int | None, expected_resolution_
 
 def _read_layers(path: Path, dataset: xr.Dataset, index: int | slice
                  ) -> dict[str, NDArray[np.generic]]:
-    """The layers (and ``dem_m`` where stored) of tile ``index`` ``(H, W)`` or of a slice of
-    tiles ``(n, H, W)``.
+    """The layers (and ``dem_m``, ``known`` where stored) of tile ``index`` ``(H, W)`` or of a
+    slice of tiles ``(n, H, W)``.
 
     Raises:
         TileSetError: Naming the array, if one cannot be read (a file changed after
             :func:`verify_store`).
     """
     arrays: dict[str, NDArray[np.generic]] = {}
-    for name in (*LAYERS, "dem_m"):
+    for name in (*LAYERS, *OPTIONAL_LAYERS):
         if name in dataset:
             try:
                 arrays[name] = np.asarray(dataset[name][index].values)
@@ -436,7 +440,8 @@ def _tile(tile_id: str, arrays: dict[str, NDArray[np.generic]], j: int | None,
 
     return Tile(tile_id=tile_id, dem=layer("dem"), infra=layer("infra"), flood=layer("flood"),
                 damage=layer("damage"), aoi=layer("aoi"), resolution_m=resolution,
-                origin_xy=origin, dem_m=layer("dem_m") if "dem_m" in arrays else None)
+                origin_xy=origin, dem_m=layer("dem_m") if "dem_m" in arrays else None,
+                known=layer("known") if "known" in arrays else None)
 
 
 def read_tiles(

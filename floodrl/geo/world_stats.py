@@ -8,6 +8,11 @@ Two kinds of figures, computed the same way for any scenario and for the real AO
   flooded and of the dry buildings and the share of all buildings that are targets. A building
   holds damage when a damage point lies inside its footprint (the definition behind the real
   event's figures in ``../shared/data/SOURCES.md``).
+* the clustering statistic of :mod:`floodrl.geo.clustering` — over building footprints (the
+  world's whole OSM file; the real SN8 window's 759): whether a building's damage predicts its
+  neighbours' within R metres beyond what the flood and the distance to its edge explain (a
+  building is damaged there when a point lies within 10 m of its footprint, the rule behind
+  SOURCES.md's clustering figures).
 * :func:`damage_position` — from the tiles' damage layers: the share of damage pixels per
   quadrant of a tile, in the inner 50 % square (a quarter of the area, so 0.25 when damage is
   placed without regard to the tile grid) against the ring around it, and in the outer 10 %
@@ -36,10 +41,11 @@ from numpy.typing import NDArray
 from floodrl import paths
 from floodrl.config import Fusion, Grid, Tiles
 from floodrl.geo.build import read_vectors
+from floodrl.geo.clustering import N_PERMUTATIONS, building_labels, clustering_stats
 from floodrl.geo.fusion import fuse_damage
 from floodrl.geo.raster import aoi_grid, burn, burn_damage, cut_tiles, tile_sums
 from floodrl.geo.scenario import SourceManifest
-from floodrl.geo.sources import read_ems_product
+from floodrl.geo.sources import read_ems_product, read_osm
 from floodrl.geo.tiles import SHARD_TILES, open_tiles, read_tile_index
 
 GRADE_NAMES = ("possibly_damaged", "damaged", "destroyed")
@@ -348,11 +354,44 @@ def tile_counts(index: pd.DataFrame) -> dict[str, dict[str, int]]:
     return out
 
 
-def scenario_stats(root: Path, crs: str) -> dict[str, Any]:
-    """Event, position and tile figures of the pipeline outputs under ``root``.
+def clustering(buildings: gpd.GeoDataFrame, points: gpd.GeoDataFrame, flood: gpd.GeoDataFrame,
+               n_permutations: int = N_PERMUTATIONS, seed: int = 0) -> dict[str, Any] | None:
+    """The clustering statistic (:func:`floodrl.geo.clustering.clustering_stats`) at 50, 100,
+    200 and 400 m over ``buildings``, as a plain mapping; None without buildings.
 
-    Reads the raw EMS products through the manifest (with the project's readers), the fused
-    vectors (building footprints) and the tile stores and index.
+    Args:
+        buildings: Footprints (metric CRS), every building considered.
+        points: Graded damage points (same CRS).
+        flood: Flood-extent polygons (same CRS).
+        n_permutations: Permutations of the stratified null per radius.
+        seed: Seed of the permutations.
+    """
+    if len(buildings) == 0:
+        return None
+    labels = building_labels(buildings.geometry.values, points.geometry.values,
+                             flood.geometry.values)
+    return clustering_stats(labels, n_permutations=n_permutations, seed=seed).as_dict()
+
+
+def scenario_stats(root: Path, crs: str, n_permutations: int = N_PERMUTATIONS,
+                   seed: int = 0) -> dict[str, Any]:
+    """Event, clustering, position and tile figures of the pipeline outputs under ``root``.
+
+    Reads the raw EMS products and OSM file through the manifest (with the project's readers),
+    the fused vectors (building footprints) and the tile stores and index. The clustering
+    statistic runs over every building footprint of the OSM file (areas the file leaves
+    without buildings take no part) against the products' points and flood extent.
+
+    Args:
+        root: Repository root of the pipeline run.
+        crs: Metric CRS of the computation.
+        n_permutations: Permutations of the clustering statistic's null per radius; 0 leaves
+            the statistic out.
+        seed: Seed of the permutations.
+
+    Returns:
+        ``scenario``, ``event``, ``clustering`` (None with ``clustering_note`` where there is
+        no OSM footprint or ``n_permutations`` is 0), ``position`` and ``tiles``.
 
     Raises:
         SourceError: If a stage's output is missing.
@@ -363,24 +402,45 @@ def scenario_stats(root: Path, crs: str) -> dict[str, Any]:
     vectors = read_vectors(root / paths.VECTORS)
     points = gpd.GeoDataFrame(pd.concat([p.points for p in products], ignore_index=True),
                               geometry="geometry", crs=crs)
+    flood = gpd.GeoDataFrame(pd.concat([p.flood for p in products], ignore_index=True),
+                             geometry="geometry", crs=crs)
     buildings = vectors.buildings if len(vectors.buildings) else None
     event = event_stats(vectors.aoi, vectors.flood, points, buildings)
+    out: dict[str, Any] = {"scenario": manifest.scenario, "event": event.as_dict()}
+    out["clustering"], note = None, None
+    if n_permutations <= 0:
+        note = "not computed (no permutations asked for)"
+    elif manifest.osm is None:
+        note = "the scenario has no OSM file (no building footprints)"
+    else:
+        footprints = read_osm(Path(manifest.osm), crs).buildings
+        out["clustering"] = clustering(footprints, points, flood, n_permutations, seed)
+        if out["clustering"] is None:
+            note = f"{manifest.osm}: no building footprints"
+    if note is not None:
+        out["clustering_note"] = note
     blocks = (b for s in paths.SPLITS for b in store_damage_blocks(root / paths.tile_store(s)))
-    return {"scenario": manifest.scenario, "event": event.as_dict(),
-            "position": damage_position(blocks).as_dict(),
-            "tiles": tile_counts(read_tile_index(root / paths.TILE_INDEX))}
+    out["position"] = damage_position(blocks).as_dict()
+    out["tiles"] = tile_counts(read_tile_index(root / paths.TILE_INDEX))
+    return out
 
 
-def real_aoi15_stats(shared: Path, crs: str) -> dict[str, Any]:
-    """Event figures of the real EMSR517 AOI15 (v1), building rates from the SN8 OSM window.
+def real_aoi15_stats(shared: Path, crs: str, n_permutations: int = N_PERMUTATIONS,
+                     seed: int = 0) -> dict[str, Any]:
+    """Event figures of the real EMSR517 AOI15 (v1), building rates and the clustering
+    statistic from the SN8 OSM window.
 
     Args:
         shared: The folder of the real files (``../shared/data``).
         crs: Metric CRS of the computation.
+        n_permutations: Permutations of the clustering statistic's null per radius; 0 leaves
+            it out (None).
+        seed: Seed of the permutations (0 gives SOURCES.md's figures exactly).
 
     Returns:
-        ``{"event": ..., "window": ...}``: the AOI's figures (no buildings: the EMS layers hold
-        damaged buildings only) and the same over the SN8 window with its 759 real footprints.
+        ``{"event": ..., "window": ..., "clustering": ...}``: the AOI's figures (no buildings:
+        the EMS layers hold damaged buildings only), the same over the SN8 window with its 759
+        real footprints, and the clustering statistic over those footprints.
     """
     product = read_ems_product(shared / REAL_EMS, crs)
     event = event_stats(product.aoi, product.flood, product.points, None)
@@ -389,7 +449,9 @@ def real_aoi15_stats(shared: Path, crs: str) -> dict[str, Any]:
     in_window = gpd.GeoDataFrame(geometry=[window], crs=crs)
     window_stats = event_stats(in_window, product.flood, product.points, buildings,
                                rate_aoi=window)
-    return {"event": event.as_dict(), "window": window_stats.as_dict()}
+    clustered = (clustering(buildings, product.points, product.flood, n_permutations, seed)
+                 if n_permutations > 0 else None)
+    return {"event": event.as_dict(), "window": window_stats.as_dict(), "clustering": clustered}
 
 
 def real_aoi15_damage(shared: Path, grid_config: Grid, tiles_config: Tiles, fusion: Fusion

@@ -98,5 +98,6 @@ def write_synthetic_scenario(out_dir: Path, config: SyntheticData, seed: int) ->
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xE35]))
     write_ems(world, paths.ems_dir, rng, tr)
     write_osm(world, paths.osm, tr)
-    write_dem(world, paths.dem, tr)
+    write_dem(world, paths.dem, tr, config.realism,
+              np.random.default_rng(np.random.SeedSequence([int(seed), 0xD3E0])))
     return paths

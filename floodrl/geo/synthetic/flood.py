@@ -155,7 +155,8 @@ def damage_points(r_dmg: np.random.Generator, r_pts: np.random.Generator,
                   buildings: Buildings, classes: Arr, hand_grid: Arr, aoi_box: Box,
                   aoi: Polygon, fh: float, river: Line, river_hw: Arr,
                   style: SceneStyle = VALLEY_STYLE, spare: Arr | None = None,
-                  streams: list[Line] | None = None
+                  streams: list[Line] | None = None, hidden: Arr | None = None,
+                  velocity: Arr | None = None, velocity_w: float = 0.0
                   ) -> tuple[Arr, Arr, Arr, Arr, Arr, Arr, Arr]:
     """Damage grades and EMS points from flood depth at each building and its bank distance.
 
@@ -168,6 +169,12 @@ def damage_points(r_dmg: np.random.Generator, r_pts: np.random.Generator,
     valley are spared. Points lie inside the footprint, 5 % of them 1–7 m outside it; 3 % of
     the buildings with a point are left out of OSM. ``streams``, where given, count as banks
     (3 m half width) beside the river's.
+
+    ``hidden`` (per building, logits) is a spatially correlated field no input shows (debris,
+    flow paths): it shifts each building's chance of a point in logits and its grade score by a
+    quarter of it. ``velocity`` (per building, about 1 on average) is a flow-velocity proxy: the
+    score's depth term reads ``(1 - velocity_w) · depth + velocity_w · depth · velocity``, the
+    flow intensity that sets flash-flood damage more than depth alone.
 
     Returns:
         Per building: flood depth (m) and distance from the bank (m) and whether OSM holds it;
@@ -187,11 +194,14 @@ def damage_points(r_dmg: np.random.Generator, r_pts: np.random.Generator,
         ds, _ = stream.tree.query(np.stack([buildings.cx, buildings.cy], axis=1))
         bank = np.minimum(bank, np.maximum(ds - 3.0, 0.0))
     depth = np.where(wet, np.clip(fh - hand_b, 0.0, None), 0.0)
-    # Deep water and the fast current near the channel destroy; shallow water far from it
-    # leaves buildings possibly damaged.
-    score = (style.depth_w * np.tanh(depth / style.depth_m)
+    intensity = depth if velocity is None else depth * (1.0 - velocity_w + velocity_w * velocity)
+    # Deep, fast water near the channel destroys; shallow water far from it leaves buildings
+    # possibly damaged.
+    score = (style.depth_w * np.tanh(intensity / style.depth_m)
              + style.bank_w * np.exp(-bank / style.bank_m)
              + r_dmg.normal(0.0, style.score_noise, n_b))
+    if hidden is not None:
+        score = score + 0.25 * hidden
     grade = np.where(score > DESTROYED_SCORE, 3, np.where(score > DAMAGED_SCORE, 2, 1))
     if style.near_decay_m > 0:
         # Dry buildings near the flood: p_near decaying with the distance to the nearest
@@ -207,6 +217,10 @@ def damage_points(r_dmg: np.random.Generator, r_pts: np.random.Generator,
     p_point = np.where(wet, style.p_wet, np.where(near, p_near, style.p_far))
     if spare is not None:
         p_point = np.where(wet | near, p_point * spare, p_point)
+    if hidden is not None:
+        logit = np.log(np.clip(p_point, 1e-6, 1 - 1e-6)) - np.log1p(-np.clip(p_point, 1e-6,
+                                                                            1 - 1e-6))
+        p_point = 1.0 / (1.0 + np.exp(-(logit + hidden)))
     grade = np.where(wet, grade, np.where(r_dmg.random(n_b) < 0.1, 2, 1))
     centre_in = shapely.contains_xy(aoi, buildings.cx, buildings.cy)
     has_point = (r_dmg.random(n_b) < p_point) & centre_in

@@ -15,7 +15,7 @@ import shapely
 from rasterio.transform import Affine
 from shapely.geometry import Polygon, box
 
-from floodrl.config import SyntheticData, SyntheticWorld
+from floodrl.config import SyntheticData, SyntheticRealism, SyntheticWorld
 from floodrl.geo.synthetic.flood import (
     FLOOD_RES_M,
     damage_points,
@@ -78,11 +78,16 @@ class World:
         aoi_box: Its bounding box, metres.
         scenes: The scenes, row by row from the north-west; their ``osm_clip`` boxes tile the
             OSM extract without overlap.
+        known_area: Where the OSM building layer is known (complete or partial blocks), metres;
+            None = everywhere (no declared extent is written).
+        dem_void: The box without DEM, metres, or None.
     """
 
     aoi: Polygon
     aoi_box: Box
     scenes: list[Scene]
+    known_area: shapely.Geometry | None = None
+    dem_void: Box | None = None
 
 
 def aoi_polygon(rng: np.random.Generator, width: float, height: float) -> Polygon:
@@ -130,21 +135,28 @@ def build_scene(config: SyntheticData, seed: int) -> Scene:
         seed: Non-negative integer seed.
     """
     rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(
-        [int(seed), 0x5E17_A4D2]).spawn(8)]
+        [int(seed), 0x5E17_A4D2]).spawn(9)]
     width, height = config.width_km * 1000.0, config.height_km * 1000.0
     aoi_box = (ORIGIN_E, ORIGIN_N, ORIGIN_E + width, ORIGIN_N + height)
     aoi = aoi_polygon(rngs[0], width, height)
     style = SceneStyle(flood_height_m=config.flood_height_m)
+    if config.realism.damage_field_sd > 0:
+        # As on the real event (SN8 window): about 70 % of flooded buildings damaged and about
+        # 10 % of dry ones, those near the flood's edge.
+        style = SceneStyle(flood_height_m=config.flood_height_m, p_wet=0.85, p_near=0.5,
+                           near_m=0.0, near_decay_m=50.0)
     osm_clip = (aoi_box[0] - OSM_MARGIN_M, aoi_box[1] - OSM_MARGIN_M,
                 aoi_box[2] + OSM_MARGIN_M, aoi_box[3] + OSM_MARGIN_M)
     n_tracks = max(1, int(round(config.width_km * config.height_km / 5.0)))
-    return _populate(rngs, aoi, aoi_box, style, config.n_villages, config.n_farms, n_tracks,
-                     osm_clip)
+    return _populate(rngs[:8], aoi, aoi_box, style, config.n_villages, config.n_farms, n_tracks,
+                     osm_clip, realism=config.realism, real_rng=rngs[8])
 
 
 def _populate(rngs: list[np.random.Generator], aoi: Polygon, aoi_box: Box, style: SceneStyle,
               n_villages: int, n_farms: int, n_tracks: int, osm_clip: Box,
-              spare_rng: np.random.Generator | None = None, own_box: bool = False) -> Scene:
+              spare_rng: np.random.Generator | None = None, own_box: bool = False,
+              realism: SyntheticRealism | None = None,
+              real_rng: np.random.Generator | None = None) -> Scene:
     """Terrain, roads, buildings, flood and damage of one scene over ``aoi_box``.
 
     Args:
@@ -160,6 +172,8 @@ def _populate(rngs: list[np.random.Generator], aoi: Polygon, aoi_box: Box, style
         spare_rng: Draws the field that spares stretches of the valley (world scenes only).
         own_box: Keep only buildings whose centre lies inside ``osm_clip`` (world scenes,
             whose neighbours fill the boxes beside it).
+        realism: The hidden damage field and the velocity proxy (None: neither).
+        real_rng: Draws the hidden damage field (with ``realism``).
     """
     r_geo, r_noise, r_vil, r_farm, r_dmg, r_pts, r_tracks, r_flood = rngs
     width, height = aoi_box[2] - aoi_box[0], aoi_box[3] - aoi_box[1]
@@ -215,14 +229,90 @@ def _populate(rngs: list[np.random.Generator], aoi: Polygon, aoi_box: Box, style
         xy = np.stack([buildings.cx, buildings.cy], axis=1)
         spare = smoothstep(0.5 + 0.5 * np.tanh(style.cluster_gain * field(xy)
                                                + style.cluster_bias))
+    hidden = velocity = None
+    velocity_w = 0.0
+    if realism is not None and real_rng is not None:
+        xy = np.stack([buildings.cx, buildings.cy], axis=1)
+        if realism.damage_field_sd > 0:
+            lam = realism.damage_field_m
+            hidden = realism.damage_field_sd * Noise(real_rng, centre, radius,
+                                                     [(lam, 0.85), (lam / 2.5, 0.53)])(xy)
+        if realism.velocity_w > 0:
+            velocity = velocity_proxy(terrain, xy, style.bank_m, terrain.river_hw,
+                                      terrain.river)
+            velocity_w = realism.velocity_w
     depth, bank, in_osm, bi, pts, grade, src = damage_points(
         r_dmg, r_pts, buildings, classes, hand_grid, aoi_box, aoi, fh, terrain.river,
-        terrain.river_hw, style, spare, streams if style.trib_flood_m > 0 else None)
+        terrain.river_hw, style, spare, streams if style.trib_flood_m > 0 else None,
+        hidden, velocity, velocity_w)
     return Scene(aoi=aoi, aoi_box=aoi_box, region=region, terrain=terrain, roads=roads,
                  streams=streams, buildings=buildings, in_osm=in_osm, points=pts,
                  point_building=bi, point_grade=grade, point_src=src, flood=flood,
                  flood_grid=(classes, transform), depth=depth, bank=bank, osm_clip=osm_clip,
                  style=style)
+
+
+def velocity_proxy(terrain: Terrain, xy: Arr, bank_m: float, river_hw: Arr, river: Line
+                   ) -> Arr:
+    """A flow-velocity proxy at ``(N, 2)`` points, about 1 on average: faster near the channel
+    (``0.5 + exp(-bank distance / bank_m)``) and where the valley floor narrows (the floor's
+    median half width over the local one, within [0.5, 2])."""
+    _, ia = terrain.axis.tree.query(xy)
+    constriction = np.clip(np.median(terrain.floor_hw) / terrain.floor_hw[ia], 0.5, 2.0)
+    dr, ir = river.tree.query(xy)
+    bank = np.maximum(dr - river_hw[ir], 0.0)
+    return constriction * (0.5 + np.exp(-bank / bank_m)) / 1.1
+
+
+def building_availability(world: World, realism: SyntheticRealism, rng: np.random.Generator
+                          ) -> World:
+    """Draw the OSM building layer per block: complete, partial or none.
+
+    Blocks of ``realism.building_block_km`` tile the AOI box from its south-west corner. A
+    partial block keeps each building with probability ``realism.partial_keep``; a block with
+    none drops every building and lies outside ``known_area``. Scenes' ``in_osm`` are updated
+    in place (the damage points stay: without a footprint they become fixed squares, as on the
+    real AOI15 without OSM).
+
+    Returns:
+        ``world`` with ``known_area`` set (None when every block is complete).
+    """
+    x0, y0, x1, y1 = world.aoi_box
+    size = realism.building_block_km * 1000.0
+    nx, ny = max(1, math.ceil((x1 - x0) / size)), max(1, math.ceil((y1 - y0) / size))
+    u = rng.random((ny, nx))
+    keep_u = realism.buildings_complete
+    part_u = keep_u + realism.buildings_partial
+    state = np.where(u < keep_u, 2, np.where(u < part_u, 1, 0))  # 2 complete, 1 partial, 0 none
+    if (state == 2).all():
+        return world
+    known = [box(x0 + i * size - OSM_MARGIN_M * (i == 0), y0 + j * size - OSM_MARGIN_M * (j == 0),
+                 x0 + (i + 1) * size + OSM_MARGIN_M * (i == nx - 1),
+                 y0 + (j + 1) * size + OSM_MARGIN_M * (j == ny - 1))
+             for j in range(ny) for i in range(nx) if state[j, i] > 0]
+    for scene in world.scenes:
+        b = scene.buildings
+        i = np.clip(((b.cx - x0) // size).astype(np.int64), 0, nx - 1)
+        j = np.clip(((b.cy - y0) // size).astype(np.int64), 0, ny - 1)
+        where = state[j, i]
+        drawn = rng.random(len(b)) < realism.partial_keep
+        scene.in_osm = scene.in_osm & ((where == 2) | ((where == 1) & drawn))
+    world.known_area = shapely.union_all(known) if known else shapely.Polygon()
+    return world
+
+
+def dem_void(world: World, realism: SyntheticRealism, rng: np.random.Generator) -> World:
+    """Set ``world.dem_void``: a band of ``realism.dem_void_share`` of the AOI box's width along
+    its west or east edge (drawn), reaching beyond the DEM's margin."""
+    if realism.dem_void_share <= 0:
+        return world
+    x0, y0, x1, y1 = world.aoi_box
+    width = realism.dem_void_share * (x1 - x0)
+    far = DEM_MARGIN_M + 1000.0
+    west = bool(rng.random() < 0.5)
+    world.dem_void = ((x0 - far, y0 - far, x0 + width, y1 + far) if west
+                      else (x1 - width, y0 - far, x1 + far, y1 + far))
+    return world
 
 
 def _dry_grid(aoi_box: Box) -> tuple[Arr, Affine, Arr]:
@@ -257,7 +347,8 @@ def build_world(config: SyntheticData, seed: int) -> World:
     """
     if config.world.n_scenes == 1:
         scene = build_scene(config, seed)
-        return World(aoi=scene.aoi, aoi_box=scene.aoi_box, scenes=[scene])
+        return _observed(World(aoi=scene.aoi, aoi_box=scene.aoi_box, scenes=[scene]), config,
+                         seed)
     world = config.world
     boxes = world_boxes(world)
     aoi = shapely.union_all([box(*b) for b in boxes]).buffer(-WORLD_AOI_INSET_M,
@@ -271,8 +362,8 @@ def build_world(config: SyntheticData, seed: int) -> World:
     children = np.random.SeedSequence([int(seed), 0x30B1_D5CE]).spawn(world.n_scenes)
     area = world.scene_km ** 2
     for child, scene_box in zip(children, boxes, strict=True):
-        streams = [np.random.default_rng(s) for s in child.spawn(10)]
-        r_style, r_spare = streams[8], streams[9]
+        streams = [np.random.default_rng(s) for s in child.spawn(11)]
+        r_style, r_spare, r_real = streams[8], streams[9], streams[10]
         style = draw_style(r_style, world)
         n_villages = int(r_style.poisson(world.villages_per_km2 * area))
         n_farms = int(r_style.poisson(world.farms_per_km2 * area))
@@ -284,5 +375,14 @@ def build_world(config: SyntheticData, seed: int) -> World:
         part = aoi.intersection(box(*scene_box))
         part = part if isinstance(part, Polygon) else box(*scene_box).buffer(-WORLD_AOI_INSET_M)
         scenes.append(_populate(streams[:8], part, scene_box, style, n_villages, n_farms,
-                                max(1, int(round(area / 5.0))), clip, r_spare, own_box=True))
-    return World(aoi=aoi, aoi_box=(x0, y0, x1, y1), scenes=scenes)
+                                max(1, int(round(area / 5.0))), clip, r_spare, own_box=True,
+                                realism=config.realism, real_rng=r_real))
+    return _observed(World(aoi=aoi, aoi_box=(x0, y0, x1, y1), scenes=scenes), config, seed)
+
+
+def _observed(world: World, config: SyntheticData, seed: int) -> World:
+    """The world as a responder's sources show it: building availability and the DEM void,
+    from a stream of their own."""
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x0B5E_4EED]))
+    world = building_availability(world, config.realism, rng)
+    return dem_void(world, config.realism, rng)

@@ -2,8 +2,11 @@
 
 * :func:`write_ems` — Copernicus EMS-style GeoJSON layers in CRS84 lon/lat, in the layout GDAL
   gives the real EMS files;
-* :func:`write_osm` — OSM XML 0.6 (nodes first, ids ascending);
-* :func:`write_dem` — a float32 GeoTIFF in EPSG:4326 on the Copernicus GLO-30 grid.
+* :func:`write_osm` — OSM XML 0.6 (nodes first, ids ascending), and where the world's building
+  layer is not known everywhere the declared extent beside it
+  (``<name>.extent.geojson``, see :func:`floodrl.geo.sources.extent_sidecar`);
+* :func:`write_dem` — a float32 GeoTIFF in EPSG:4326 on the Copernicus GLO-30 grid, the terrain
+  as a real DEM shows it (:class:`floodrl.config.SyntheticRealism`).
 
 Every file is written under a temporary name and renamed (:mod:`floodrl.io`).
 """
@@ -21,9 +24,11 @@ import rasterio
 import shapely
 from pyproj import Transformer
 from rasterio.transform import Affine
+from scipy import ndimage
 from scipy.spatial import cKDTree
 from shapely.geometry import LineString, Point, Polygon, box
 
+from floodrl.config import SyntheticRealism
 from floodrl.geo.synthetic.flood import GRADES
 from floodrl.geo.synthetic.geometry import UTM_CRS, Arr, Box, inside, parts
 from floodrl.geo.synthetic.scene import DEM_MARGIN_M, OSM_MARGIN_M, Scene, World
@@ -292,6 +297,13 @@ def write_osm(world: World, path: Path, tr: Transformer) -> None:
                 w.way(np.asarray(part.simplify(0.5).coords), {"waterway": "stream"})
     text = w.text(_lonlat_bounds(tr, obox))
     write_text_atomic(path, text)
+    sidecar = path.with_name(path.name + ".extent.geojson")
+    if world.known_area is not None:
+        known = world.known_area.intersection(box(*obox))
+        _write_geojson(sidecar, [({"known": "buildings"}, part)
+                                 for part in parts(known, Polygon)], tr)
+    elif sidecar.exists():
+        sidecar.unlink()
 
 
 def _elevation(world: World, pts: Arr) -> Arr:
@@ -311,13 +323,18 @@ def _elevation(world: World, pts: Arr) -> Arr:
     return z
 
 
-def write_dem(world: World, path: Path, tr: Transformer) -> None:
+def write_dem(world: World, path: Path, tr: Transformer,
+              realism: SyntheticRealism | None = None,
+              rng: np.random.Generator | None = None) -> None:
     """Write the terrain over the AOI box plus ``DEM_MARGIN_M`` as a float32 GeoTIFF.
 
     The grid is EPSG:4326 at 1.5″ × 1″ snapped to whole multiples of the spacing (like the
     Copernicus GLO-30 tiles); heights in metres rounded to 1 cm, deflate-compressed. In a
     world each scene's terrain fills its own box, so heights may step at the scenes' edges
-    (which are tile edges).
+    (which are tile edges). With ``realism`` the terrain is written as a real DEM shows it:
+    averaged over cells of ``dem_res_m`` (held constant over each cell, like a coarse DEM
+    resampled), each cell off by a normal error of ``dem_noise_m`` (drawn from ``rng``), and
+    no data in ``world.dem_void``.
     """
     x0, y0, x1, y1 = world.aoi_box
     lon0, lat0, lon1, lat1 = _lonlat_bounds(tr, (x0 - DEM_MARGIN_M, y0 - DEM_MARGIN_M,
@@ -333,6 +350,11 @@ def write_dem(world: World, path: Path, tr: Transformer) -> None:
     to_utm = Transformer.from_crs("EPSG:4326", UTM_CRS, always_xy=True)
     ex, ny = to_utm.transform(glon.ravel(), glat.ravel())
     z = _elevation(world, np.stack([ex, ny], axis=1)).reshape(height, width)
+    if realism is not None:
+        z = _observed_dem(z, realism, rng or np.random.default_rng(0))
+        if world.dem_void is not None:
+            z = np.where(inside(np.stack([ex, ny], axis=1), world.dem_void).reshape(z.shape),
+                         DEM_NODATA, z)
     z = np.round(z, 2).astype(np.float32)
     transform = Affine(DEM_DLON, 0.0, west, 0.0, -DEM_DLAT, north)
 
@@ -346,3 +368,25 @@ def write_dem(world: World, path: Path, tr: Transformer) -> None:
             dst.update_tags(1, units="metre")
 
     write_atomic(path, write)
+
+
+def _observed_dem(z: Arr, realism: SyntheticRealism, rng: np.random.Generator) -> Arr:
+    """``(H, W)`` heights on the 1″ grid seen as a DEM of ``realism.dem_res_m`` cells with a
+    per-cell error (metres)."""
+    cell = max(1, int(round(realism.dem_res_m / (DEM_DLAT * 111_200.0))))
+    if cell > 1:
+        # Block means, each held over its cell (a coarse DEM as a fine grid shows it).
+        h, w = z.shape
+        rows, cols = np.arange(h) // cell, np.arange(w) // cell
+        sums = np.zeros((rows[-1] + 1, cols[-1] + 1))
+        np.add.at(sums, (rows[:, None], cols[None, :]), z)
+        counts = np.bincount(rows)[:, None] * np.bincount(cols)[None, :]
+        coarse = sums / counts
+    else:
+        coarse = z.copy()
+        rows, cols = np.arange(z.shape[0]), np.arange(z.shape[1])
+    if realism.dem_noise_m > 0:
+        # Smoothed a little, as a real DEM's error is correlated over neighbouring cells.
+        error = ndimage.gaussian_filter(rng.standard_normal(coarse.shape), 0.7)
+        coarse = coarse + realism.dem_noise_m * error / max(float(error.std()), 1e-9)
+    return coarse[rows[:, None], cols[None, :]]
