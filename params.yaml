@@ -19,7 +19,7 @@ data:
     height_km: 6                 # AOI extent north-south (km)
     n_villages: 9
     n_farms: 40
-    flood_height_m: 4.0          # water level above the river channel (m)
+    flood_height_m: 3.0          # water level above the river channel (m)
     world:                       # many scenes in one AOI (n_scenes > 1; the 5 keys above then unused)
       n_scenes: 1                # 1 = the single valley above; > 1 = scenes of scene_km x scene_km
                                  #   on a grid, each its own valley, towns, farms, roads, flood, damage
@@ -38,12 +38,12 @@ data:
       dem_res_m: 90.0            # the DEM seen: true terrain averaged over 90 m cells (SRTM-like) ...
       dem_noise_m: 4.0           # ... with this error per cell (m); the flood uses the true terrain
       dem_void_share: 0.25       # no DEM along the west or east edge, this share of the width
-      building_block_km: 2       # OSM building layer drawn per 2 km block: complete, partial, none
-      buildings_complete: 0.4
-      buildings_partial: 0.25    # holds partial_keep of the buildings; the rest of the blocks none
+      building_block_km: 1       # OSM building layer drawn per 1 km block: complete, partial, none
+      buildings_complete: 0.3
+      buildings_partial: 0.3     # holds partial_keep of the buildings; the rest of the blocks none
       partial_keep: 0.5
-      damage_field_m: 120.0      # hidden correlated damage field (debris, flow paths): wavelength
-      damage_field_sd: 1.5       #   and sd in logits; fitted to the real 50-100 m clustering
+      damage_field_m: 45.0       # hidden correlated damage field (debris, flow paths): wavelength
+      damage_field_sd: 2.5       #   and sd in logits; fitted to the real 50-100 m clustering
       velocity_w: 0.5            # damage grade from depth x velocity proxy (0 = depth alone)
   ahr2021:
     products:                    # EMS vector packages; add AOIs here

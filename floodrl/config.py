@@ -214,12 +214,12 @@ class SyntheticRealism:
     dem_res_m: NonNegativeFloat = 90.0
     dem_noise_m: NonNegativeFloat = 4.0
     dem_void_share: Annotated[Float, Field(ge=0, le=0.9)] = 0.25
-    building_block_km: PositiveInt = 2
-    buildings_complete: Fraction = 0.4
-    buildings_partial: Fraction = 0.25
+    building_block_km: PositiveInt = 1
+    buildings_complete: Fraction = 0.3
+    buildings_partial: Fraction = 0.3
     partial_keep: Fraction = 0.5
-    damage_field_m: PositiveFloat = 120.0
-    damage_field_sd: NonNegativeFloat = 1.5
+    damage_field_m: PositiveFloat = 45.0
+    damage_field_sd: NonNegativeFloat = 2.5
     velocity_w: Fraction = 0.5
 
     @model_validator(mode="after")
@@ -302,7 +302,7 @@ class SyntheticData:
     height_km: Annotated[Float, Field(ge=1)] = 6.0
     n_villages: NonNegativeInt = 9
     n_farms: NonNegativeInt = 40
-    flood_height_m: Annotated[Float, Field(gt=0, le=50)] = 4.0
+    flood_height_m: Annotated[Float, Field(gt=0, le=50)] = 3.0
     world: SyntheticWorld = field(default_factory=SyntheticWorld)
     realism: SyntheticRealism = field(default_factory=SyntheticRealism)
 

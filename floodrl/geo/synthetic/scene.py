@@ -141,10 +141,11 @@ def build_scene(config: SyntheticData, seed: int) -> Scene:
     aoi = aoi_polygon(rngs[0], width, height)
     style = SceneStyle(flood_height_m=config.flood_height_m)
     if config.realism.damage_field_sd > 0:
-        # As on the real event (SN8 window): about 70 % of flooded buildings damaged and about
-        # 10 % of dry ones, those near the flood's edge.
-        style = SceneStyle(flood_height_m=config.flood_height_m, p_wet=0.85, p_near=0.5,
-                           near_m=0.0, near_decay_m=50.0)
+        # As on the real event (SN8 window): about a quarter of the buildings touch the flood
+        # (the main road at the foot of the slope, villages climbing it), about 70 % of those
+        # are damaged and about 10 % of dry ones, those near the flood's edge.
+        style = SceneStyle(flood_height_m=config.flood_height_m, road_offset=0.97,
+                           p_wet=0.85, p_near=0.35, near_m=0.0, near_decay_m=50.0)
     osm_clip = (aoi_box[0] - OSM_MARGIN_M, aoi_box[1] - OSM_MARGIN_M,
                 aoi_box[2] + OSM_MARGIN_M, aoi_box[3] + OSM_MARGIN_M)
     n_tracks = max(1, int(round(config.width_km * config.height_km / 5.0)))
