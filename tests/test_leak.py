@@ -5,7 +5,8 @@ over EMS / OSM / DEM files in their real formats), once with the damage points a
 once with other damage points (moved and regraded, or all marked "No visible damage", and with
 ``transportationL``'s ``damage_gra`` shuffled), and checks, tile by tile, that everything a
 method reads before a cell is revealed is bit-identical: the static layers (``dem``, ``dem_m``,
-``infra``, ``flood``, ``aoi``), the prior model's features and its prior map (the greedy and
+``infra``, ``flood``, ``aoi``, ``known``), the prior model's features (the flood-extent and
+building-known features among them) and its prior map (the greedy and
 prior-Lawnmower planners' input), and every observation channel of a fixed flight outside the
 camera footprint (the flood/damage channel inside the footprint is what flying reveals).
 
@@ -52,7 +53,7 @@ SHARED = Path(os.environ.get("FLOODRL_SHARED_DATA", ROOT.parent / "shared" / "da
 EMS_REAL = SHARED / "emsr517_aoi15_grading_v1"
 SN8_REAL = SHARED / "sn8_osm_buildings_mayschoss_rech" / "buildings.geojson"
 NO_SHARED = "../shared/data (real EMSR517 product and SN8 footprints) absent"
-STATIC = ("dem", "dem_m", "infra", "flood", "aoi")
+STATIC = ("dem", "dem_m", "infra", "flood", "aoi", "known")
 PREFIX = "TEST013_AOI01_GRA_PRODUCT"
 
 

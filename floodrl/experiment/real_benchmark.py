@@ -19,7 +19,9 @@ every tile, in the same environments and episode seeds
   (``real_prior_fitted_on``), its planner is in-sample there.
 
 Validation block (fixed before any result, never changed by one)
-    On ``aoi15``, the *tiles with damage* are the kept tiles (tile index ``split`` other than
+    The tiles of ``sn8`` (the real-footprint test) are test tiles of ``aoi15`` too, and take no
+    part in the rule below, so no choice is made on a tile of that window. On ``aoi15``, the
+    *tiles with damage* are the other kept tiles (tile index ``split`` other than
     ``excluded``) of class ``important`` or with ``damage_px > 0``. Sort them by the easting of
     the tile centre (EPSG:25832); let ``E`` be the centre easting of the ``ceil(n / 3)``-th
     easternmost of them. The validation block is every kept tile whose centre easting is
@@ -83,7 +85,6 @@ from floodrl.experiment.real_report import (
 from floodrl.experiment.real_stores import (
     AOI15,
     SN8,
-    STORES,
     RealDataMissing,
     ensure_store,
     real_inputs,
@@ -106,7 +107,8 @@ BLOCKS = (VALIDATION, TEST)
 REAL_PRIOR_SUFFIX = "+real_prior"
 REAL_PRIOR_METHODS = (GREEDY,)
 VALIDATION_RULE = (
-    "on aoi15, the tiles with damage (class important or damage_px > 0) are sorted by "
+    "the sn8 tiles are test tiles of aoi15 too and are left out of this rule; "
+    "on aoi15, the other tiles with damage (class important or damage_px > 0) are sorted by "
     "tile-centre easting; with E the centre easting of the ceil(n/3)-th easternmost of them, "
     "the validation block is every kept tile with centre easting >= E (the easternmost third "
     "of the tiles with damage plus every other kept tile as far east); every other kept tile "
@@ -165,13 +167,16 @@ def _kept_centres(index: pd.DataFrame, tile_size_m: float) -> pd.DataFrame:
     return frame.sort_values(["easting_m", "tile_id"], ignore_index=True, kind="stable")
 
 
-def validation_block(index: pd.DataFrame, tile_size_m: float) -> Blocks:
+def validation_block(index: pd.DataFrame, tile_size_m: float,
+                     hold_out: Sequence[str] = ()) -> Blocks:
     """The blocks of :data:`VALIDATION_RULE` on a store's tile index.
 
     Args:
         index: The tile index (``tile_id``, ``x_west``, ``y_north`` in metres, ``class``,
             ``damage_px``, and ``split``, whose ``excluded`` tiles are left out).
         tile_size_m: Tile edge, metres (``grid.tile_size_m``).
+        hold_out: Tile ids that are test whatever the rule says, and take no part in it (the
+            tiles of ``sn8``).
 
     Returns:
         The blocks; every kept tile is test where no kept tile has damage.
@@ -180,12 +185,13 @@ def validation_block(index: pd.DataFrame, tile_size_m: float) -> Blocks:
         ValueError: If a column is missing.
     """
     kept = _kept_centres(index, tile_size_m)
-    damaged = kept[kept["has_damage"]]
+    held = kept["tile_id"].isin(list(hold_out)).to_numpy()
+    damaged = kept[kept["has_damage"].to_numpy() & ~held]
     if damaged.empty:
         return all_test(index, tile_size_m)
     take = math.ceil(len(damaged) / 3)
     cut = float(damaged["easting_m"].to_numpy()[len(damaged) - take])
-    east = kept["easting_m"].to_numpy() >= cut
+    east = (kept["easting_m"].to_numpy() >= cut) & ~held
     return Blocks(validation=tuple(kept.loc[east, "tile_id"]),
                   test=tuple(kept.loc[~east, "tile_id"]), cut_easting_m=cut,
                   damaged=len(damaged))
@@ -243,12 +249,12 @@ class RealStore:
 
 
 def _read_store(name: str, folder: Path, build: dict[str, Any], rebuilt: bool,
-                params: Params) -> RealStore:
+                params: Params, hold_out: Sequence[str] = ()) -> RealStore:
     target = read_target_store(folder, params)
     index = read_tile_index(folder / paths.TILE_INDEX.name)
     tile_size_m = params.grid.tile_size_m
-    blocks = validation_block(index, tile_size_m) if name == AOI15 else all_test(index,
-                                                                                tile_size_m)
+    blocks = (validation_block(index, tile_size_m, hold_out) if name == AOI15
+              else all_test(index, tile_size_m))
     tiles = {t.tile_id: t for t in [*target.train, *target.val, *target.test]}
     missing = sorted(set(blocks.validation + blocks.test) - set(tiles))
     if missing:
@@ -362,8 +368,9 @@ def run_real_benchmark(raw_params: Mapping[str, Any], root: Path, data_dir: Path
     if not (root / paths.MODEL).is_file():
         raise ModelFileError(f"{root / paths.MODEL}: model file not found (train first: "
                              "`make repro`, or point --root at a trained repository)")
-    stores = {name: _read_store(name, *ensure_store(work_dir, name, raw_params, inputs), params)
-              for name in STORES}
+    sn8 = _read_store(SN8, *ensure_store(work_dir, SN8, raw_params, inputs), params)
+    stores = {AOI15: _read_store(AOI15, *ensure_store(work_dir, AOI15, raw_params, inputs),
+                                 params, hold_out=sn8.blocks.test), SN8: sn8}
     if tiles is not None:
         known = set().union(*(s.tiles for s in stores.values()))
         unknown = sorted(set(tiles) - known)

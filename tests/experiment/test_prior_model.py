@@ -20,6 +20,7 @@ from floodrl.experiment.prior_model import (
     fit_prior_model,
     static_layers,
     tile_features,
+    unmapped,
 )
 from floodrl.tile import INFRA_BUILDING, INFRA_WATER, Tile
 
@@ -158,12 +159,106 @@ def test_a_crafted_prior_file_runs_no_code(tmp_path: Path) -> None:
 def test_max_samples_caps_the_sample_on_many_tiles() -> None:
     tiles = [_tile(s) for s in range(6)]
     config = dataclasses.replace(CONFIG, model="logistic", calibration="none", max_iter=50)
+    copies = 2  # each tile also as if its building layer were unknown (unknown_copies)
     full = fit_prior_model(tiles, config, seed=0)
-    assert full.report["samples_per_stratum"] == 400  # 6 tiles × 8 × 400 < 2,000,000: unchanged
-    same = fit_prior_model(tiles, dataclasses.replace(config, max_samples=6 * 8 * 400), seed=0)
+    assert full.report["samples_per_stratum"] == 400  # 6 × 8 × 2 × 400 < 2,000,000: unchanged
+    same = fit_prior_model(tiles, dataclasses.replace(config, max_samples=6 * 8 * copies * 400),
+                           seed=0)
     np.testing.assert_array_equal(same.predict_map(tiles[0]), full.predict_map(tiles[0]))
-    capped = fit_prior_model(tiles, dataclasses.replace(config, max_samples=6 * 8 * 50), seed=0)
+    capped = fit_prior_model(tiles, dataclasses.replace(config, max_samples=6 * 8 * copies * 50),
+                             seed=0)
     assert capped.report["samples_per_stratum"] == 50
-    assert capped.report["n_samples"] <= 6 * 8 * 50 < full.report["n_samples"]
+    assert capped.report["n_samples"] <= 6 * 8 * copies * 50 < full.report["n_samples"]
     # Weighted back to the strata's sizes: the base rate is the tiles', capped or not.
     assert capped.report["base_rate"] == pytest.approx(full.report["base_rate"], rel=1e-9)
+
+
+def _flood_tile() -> Tile:
+    """A 40 × 40 px tile: the flood extent over columns 20-39, a DEM void over rows 0-9,
+    buildings in the north-west corner, the building layer unknown in the south half."""
+    n = 40
+    infra = np.zeros((n, n), np.uint8)
+    infra[12:16, 2:6] = INFRA_BUILDING
+    flood = np.zeros((n, n), np.uint8)
+    flood[:, 20:] = 1
+    dem_m = np.full((n, n), 100.0, np.float32)
+    dem_m[:10] = 0.0  # no DEM there
+    known = np.ones((n, n), np.uint8)
+    known[20:] = 0
+    zeros = np.zeros((n, n), np.uint8)
+    return Tile("flood", zeros, infra, flood, zeros, np.ones_like(zeros), dem_m=dem_m,
+                known=known)
+
+
+def test_flood_extent_building_known_and_dem_void_features() -> None:
+    tile = _flood_tile()
+    names = feature_names(CONFIG)
+    f = tile_features(tile, CONFIG).reshape(40, 40, len(names))
+
+    def col(name: str) -> np.ndarray:
+        return f[..., names.index(name)]
+
+    np.testing.assert_array_equal(col("in_flood"), tile.flood)
+    # Signed distance to the edge (2 m pixels): +2 m per pixel outside, − inside.
+    assert col("flood_edge_m")[5, 19] == pytest.approx(2.0)
+    assert col("flood_edge_m")[5, 10] == pytest.approx(20.0)
+    assert col("flood_edge_m")[5, 20] == pytest.approx(-2.0)
+    assert col("flood_edge_m")[5, 29] == pytest.approx(-20.0)
+    np.testing.assert_array_equal(col("building_known"), tile.known)
+    for name in ("dem", "dem_m_local"):
+        assert np.isnan(col(name)[:10]).all() and np.isfinite(col(name)[10:]).all()
+    # No flood anywhere: the edge distance is the cap (far), never NaN.
+    dry = dataclasses.replace(tile, flood=np.zeros_like(tile.flood))
+    edge = tile_features(dry, CONFIG)[:, names.index("flood_edge_m")]
+    assert (edge == CONFIG.cap_distance_m).all()
+    # A tile without `known` is known everywhere.
+    unknown_free = dataclasses.replace(tile, known=None)
+    assert (tile_features(unknown_free, CONFIG)[:, names.index("building_known")] == 1).all()
+
+
+def test_static_layers_carry_flood_and_known_but_not_damage() -> None:
+    tile = _flood_tile()
+    static = static_layers(tile)
+    assert static.flood is tile.flood and static.known is tile.known
+    assert not hasattr(static, "damage")
+
+
+def test_unmapped_erases_the_building_band_and_marks_it_unknown() -> None:
+    tile = _flood_tile()
+    unmapped_layers = unmapped(static_layers(tile))
+    assert not (unmapped_layers.infra == INFRA_BUILDING).any()
+    assert (unmapped_layers.known == 0).all()
+    assert (tile.infra == INFRA_BUILDING).any()  # the tile itself is untouched
+
+
+def _flooded_tile(seed: int) -> Tile:
+    """Damage only on buildings inside the flood extent (a band of columns)."""
+    tile = _tile(seed)
+    flood = np.zeros_like(tile.infra)
+    flood[:, : SIZE // 2] = 1
+    damage = ((tile.infra == INFRA_BUILDING) & (flood > 0)).astype(np.uint8)
+    return dataclasses.replace(tile, flood=flood, damage=damage)
+
+
+@pytest.mark.slow
+def test_unknown_copies_teach_the_flood_where_buildings_are_unmapped() -> None:
+    tiles = [_flooded_tile(s) for s in range(3)]
+    with_copies = fit_prior_model(tiles, CONFIG, seed=0)
+    without = fit_prior_model(tiles, dataclasses.replace(CONFIG, unknown_copies=False), seed=0)
+    assert with_copies.report["n_samples"] > without.report["n_samples"]
+    test = _flooded_tile(9)
+    blind = dataclasses.replace(test, infra=np.where(test.infra == INFRA_BUILDING, 0,
+                                                     test.infra).astype(np.uint8),
+                                known=np.zeros_like(test.infra))
+    inside = blind.flood > 0
+    prob = with_copies.predict_map(blind)
+    # With the building layer unknown, the flood extent still ranks the damage.
+    assert prob[inside].mean() > 2 * prob[~inside].mean()
+    assert evaluate_prior(with_copies, [blind])["roc_auc"] > 0.75
+
+
+def test_flood_features_are_monotone_in_the_fitted_model() -> None:
+    model = fit_prior_model([_flooded_tile(s) for s in range(2)], CONFIG, seed=0)
+    names = [feature_names(CONFIG)[i] for i in (model.columns or [])]
+    constraints = dict(zip(names, model.classifier.monotonic_cst, strict=True))
+    assert constraints["in_flood"] == 1 and constraints["flood_edge_m"] == -1

@@ -78,6 +78,15 @@ def test_the_validation_block_is_the_eastern_third_of_the_damaged_tiles() -> Non
     assert "Xeast" not in blocks.block_of()  # excluded tiles are in neither block
 
 
+def test_held_out_tiles_are_test_and_take_no_part_in_the_rule() -> None:
+    rows = [("A", 0.0, "important", 10, "test"), ("B", 1000.0, "important", 10, "test"),
+            ("C", 2000.0, "important", 10, "test"), ("D", 3000.0, "important", 10, "test")]
+    blocks = validation_block(_index(rows), 1000.0, hold_out=["D"])
+    # Without D, ceil(3 / 3) = 1 tile with damage: C, the easternmost of the other three.
+    assert blocks.validation == ("C",)
+    assert set(blocks.test) == {"A", "B", "D"}
+
+
 def test_tied_eastings_at_the_cut_all_join_the_validation_block() -> None:
     # 4 damaged tiles, ceil(4/3) = 2: the 2nd easternmost shares its easting with a third one.
     rows = [("A", 0.0, "important", 5000, "test"), ("B", 1000.0, "important", 5000, "test"),

@@ -27,7 +27,7 @@ from floodrl.geo.pipeline_stages import (
     run_vectors,
 )
 from floodrl.geo.scenario import SourceManifest
-from floodrl.geo.sources import SourceError, read_ems_product
+from floodrl.geo.sources import SourceError, extent_sidecar, read_ems_product
 from floodrl.geo.tiles import TileSetError, read_tile_index, read_tiles
 from tests.conftest import hidden_entries, output_files
 
@@ -107,6 +107,22 @@ def test_min_osm_coverage_keeps_the_tiles_the_osm_bounds_cover(
     assert metrics["kept_tiles"] == 6 and metrics["osm_covered_tiles"][">=0.5"] == 1
     fusion = json.loads((tmp_path / "all" / paths.FUSION_METRICS).read_text())
     assert fusion["layer_sources"] == {"buildings": "osm", "roads": "ems", "water": "ems"}
+    # The stores' `known` layer is the extent, pixel by pixel: where buildings are mapped.
+    tiles = {t.tile_id: t for s in paths.SPLITS
+             for t in read_tiles(tmp_path / "all" / paths.tile_store(s))}
+    assert tiles["E360_N5591"].known is not None and tiles["E360_N5591"].known.all()
+    assert not tiles["E362_N5590"].known_mask().any()
+    assert 0 < tiles["E361_N5591"].known_mask().mean() < 0.05
+
+    # A declared extent beside the OSM file replaces its bounds (kind `declared`).
+    write_geojson(extent_sidecar(osm), "extent", [({}, shapely.box(X0, Y0 + 1000, X0 + 500,
+                                                                     Y0 + 2000))])
+    declared = _run_all(_params(local, **no_split), tmp_path / "declared")
+    assert declared["osm_extent"] == "declared"
+    index = read_tile_index(tmp_path / "declared" / paths.TILE_INDEX)
+    coverage = dict(zip(index["tile_id"], index["osm_coverage"], strict=True))
+    assert coverage["E360_N5591"] == pytest.approx(0.5, abs=0.01)
+    extent_sidecar(osm).unlink()
 
     covered = _run_all(_params(local, min_osm_coverage=0.5, **no_split), tmp_path / "covered")
     assert covered["kept_tiles"] == 1 and covered["min_osm_coverage"] == 0.5

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import re
@@ -18,10 +19,16 @@ import shapely
 from rasterio.features import rasterize
 from rasterio.transform import from_origin
 
-from floodrl.config import SyntheticData, load_params, params_from_dict
+from floodrl.config import SyntheticData, SyntheticRealism, load_params, params_from_dict
 from floodrl.geo.synthetic import EMS_PRODUCT, SyntheticPaths, write_synthetic_scenario
 
-SMALL = SyntheticData(width_km=3, height_km=2, n_villages=2, n_farms=6, flood_height_m=4.0)
+# Every realism knob off: the generator as it was before data.synthetic.realism (pinned below).
+REALISM_OFF = SyntheticRealism(dem_res_m=0.0, dem_noise_m=0.0, dem_void_share=0.0,
+                               buildings_complete=1.0, buildings_partial=0.0,
+                               damage_field_sd=0.0, velocity_w=0.0)
+SMALL = SyntheticData(width_km=3, height_km=2, n_villages=2, n_farms=6, flood_height_m=4.0,
+                      realism=REALISM_OFF)
+REAL = SyntheticData(width_km=4, height_km=3, n_villages=3, n_farms=10)  # realism as default
 LAYERS = ("areaOfInterestA", "builtUpP", "observedEventA", "transportationL", "hydrographyA")
 GRADES = {"Possibly damaged", "Damaged", "Destroyed"}
 UTM = "EPSG:25832"
@@ -112,9 +119,11 @@ def test_single_valley_files_are_unchanged(small: SyntheticPaths) -> None:
 
 @pytest.mark.slow
 def test_default_valley_files_are_unchanged(tmp_path: Path) -> None:
+    # The 8 km × 6 km valley at the old flood level with realism off gives the old files.
     params = load_params(Path(__file__).resolve().parents[2] / "params.yaml")
     assert params.data.synthetic.world.n_scenes == 1
-    write_synthetic_scenario(tmp_path, params.data.synthetic, params.data.seed)
+    old = dataclasses.replace(params.data.synthetic, flood_height_m=4.0, realism=REALISM_OFF)
+    write_synthetic_scenario(tmp_path, old, params.data.seed)
     assert sha256_files(tmp_path) == DEFAULT_SHA256
 
 
@@ -307,3 +316,50 @@ def test_a_200_km2_aoi_is_generated(tmp_path: Path) -> None:
     with rasterio.open(paths.dem) as ds:
         assert ds.width * ds.height > 200_000
     assert len(gpd.read_file(layer_path(paths, "builtUpP"))) > 500
+
+
+@pytest.fixture(scope="module")
+def real_like(tmp_path_factory: pytest.TempPathFactory) -> SyntheticPaths:
+    return write_synthetic_scenario(tmp_path_factory.mktemp("real_like"), REAL, seed=5)
+
+
+def test_realism_declares_where_the_building_layer_is_known(real_like: SyntheticPaths) -> None:
+    from floodrl.geo.sources import extent_sidecar, read_osm
+
+    sidecar = extent_sidecar(real_like.osm)
+    assert sidecar.is_file()
+    known = gpd.read_file(sidecar).to_crs(UTM).union_all()
+    layers = read_osm(real_like.osm, UTM)
+    assert layers.extent_kind == "declared"
+    assert layers.extent is not None and abs(layers.extent.area - known.area) < 1.0
+    # Outside the declared extent OSM holds no building; inside it, some.
+    centres = layers.buildings.geometry.centroid
+    assert centres.within(known.buffer(1.0)).all()
+    assert len(layers.buildings) > 0
+    # The blocks without buildings still have their EMS damage points (fixed squares later).
+    points = gpd.read_file(layer_path(real_like, "builtUpP")).to_crs(UTM)
+    assert (~points.within(known)).any()
+
+
+def test_realism_off_writes_no_extent(small: SyntheticPaths) -> None:
+    from floodrl.geo.sources import extent_sidecar, read_osm
+
+    assert not extent_sidecar(small.osm).exists()
+    assert read_osm(small.osm, UTM).extent_kind == "bounds"
+
+
+def test_the_dem_is_coarse_noisy_and_has_a_void(real_like: SyntheticPaths,
+                                                small: SyntheticPaths) -> None:
+    with rasterio.open(real_like.dem) as src:
+        z = src.read(1)
+        nodata = src.nodata
+    void = z == nodata
+    assert 0.1 < void.mean() < 0.5  # a band of 25 % of the AOI's width (and its margin)
+    columns = void.all(axis=0)
+    assert columns[:5].all() or columns[-5:].all()  # along the west or the east edge
+    valid = z[:, ~columns]
+    # Held constant over 90 m cells (3 × 3 cells of 1″): neighbours mostly repeat.
+    assert np.mean(valid[:, 1:] == valid[:, :-1]) > 0.5
+    with rasterio.open(small.dem) as src:
+        exact = src.read(1)
+    assert np.mean(exact[:, 1:] == exact[:, :-1]) < 0.2

@@ -174,8 +174,10 @@ def test_no_two_tiles_alike(world_run: Path) -> None:
     tiles = [t for s in paths.SPLITS for t in read_tiles(world_run / paths.tile_store(s))]
     assert len(tiles) == 24
     infra = {hashlib.sha256(t.infra.tobytes()).hexdigest() for t in tiles}
-    dem = {hashlib.sha256(t.dem.tobytes()).hexdigest() for t in tiles}
-    assert len(infra) == len(tiles) and len(dem) == len(tiles)
+    # Tiles wholly in the DEM void (data.synthetic.realism.dem_void_share) are alike there.
+    with_dem = [t for t in tiles if t.dem.any()]
+    dem = {hashlib.sha256(t.dem.tobytes()).hexdigest() for t in with_dem}
+    assert len(infra) == len(tiles) and len(dem) == len(with_dem) >= len(tiles) // 2
     damaged = [t for t in tiles if t.damage.any()]
     assert len(damaged) >= 6
     assert len({hashlib.sha256(t.damage.tobytes()).hexdigest() for t in damaged}) == len(damaged)
