@@ -239,7 +239,8 @@ def test_synthetic_scenario_has_no_leak(tmp_path: Path) -> None:
     tiles, metrics = check_no_leak(tmp_path, _params(), raw.ems_dir, raw.osm, raw.dem)
     assert metrics["fusion"]["layer_sources"] == {"buildings": "osm", "roads": "osm",
                                                   "water": "osm"}
-    assert metrics["fusion"]["osm_extent"] == "bounds"
+    # The world declares where its building layer is known (data.synthetic.realism).
+    assert metrics["fusion"]["osm_extent"] == "declared"
     assert any((t.infra == INFRA_BUILDING).any() for t in tiles.values())
 
 

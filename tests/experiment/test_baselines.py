@@ -83,8 +83,8 @@ def test_prior_hook_reads_static_layers_only() -> None:
     artifacts = fit_baselines(train, [], PARAMS, methods=["greedy_planner"])
     assert artifacts.prior is not None and artifacts.fixed_plan is None
     tile = make_tile("village", seed=5)
-    hidden = dataclasses.replace(tile, damage=np.zeros_like(tile.damage),
-                                 flood=np.zeros_like(tile.flood))
+    # The flood extent is known before take-off (a static layer); the damage is not.
+    hidden = dataclasses.replace(tile, damage=np.zeros_like(tile.damage))
     maps = []
     for t in (tile, hidden):
         env = FleetCoverageEnv([t], spawn_mode="gaussian_formation")

@@ -171,8 +171,8 @@ def damage_points(r_dmg: np.random.Generator, r_pts: np.random.Generator,
     (3 m half width) beside the river's.
 
     ``hidden`` (per building, logits) is a spatially correlated field no input shows (debris,
-    flow paths): it shifts each building's chance of a point in logits and its grade score by a
-    quarter of it. ``velocity`` (per building, about 1 on average) is a flow-velocity proxy: the
+    flow paths): it shifts the chance of a point of each flooded or near building in logits,
+    and every grade score by a quarter of it. ``velocity`` (per building, about 1 on average) is a flow-velocity proxy: the
     score's depth term reads ``(1 - velocity_w) · depth + velocity_w · depth · velocity``, the
     flow intensity that sets flash-flood damage more than depth alone.
 
@@ -220,7 +220,8 @@ def damage_points(r_dmg: np.random.Generator, r_pts: np.random.Generator,
     if hidden is not None:
         logit = np.log(np.clip(p_point, 1e-6, 1 - 1e-6)) - np.log1p(-np.clip(p_point, 1e-6,
                                                                             1 - 1e-6))
-        p_point = 1.0 / (1.0 + np.exp(-(logit + hidden)))
+        # Near the flood only: far from it a point is an interpreter's false alarm.
+        p_point = np.where(wet | near, 1.0 / (1.0 + np.exp(-(logit + hidden))), p_point)
     grade = np.where(wet, grade, np.where(r_dmg.random(n_b) < 0.1, 2, 1))
     centre_in = shapely.contains_xy(aoi, buildings.cx, buildings.cy)
     has_point = (r_dmg.random(n_b) < p_point) & centre_in
