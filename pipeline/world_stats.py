@@ -93,7 +93,8 @@ def markdown(report: dict[str, Any]) -> str:
     wc = world.get("clustering") or {}
     rc = (real or {}).get("clustering") or {}
     lines = ["# World statistics vs the real event", "",
-             f"Scenario `{world['scenario']}` under `{report['root']}`; {REAL_EVENT_NOTE}.", "",
+             f"Scenario `{world['scenario']}` of the repository's params.yaml; "
+             f"{REAL_EVENT_NOTE}.", "",
              "| figure | world | real AOI15 | real SN8 window |", "|---|---|---|---|"]
     rows: list[tuple[str, str, Any, Any, Any]] = [
         ("AOI, km²", "num", we["aoi_km2"], re_.get("aoi_km2"), rw.get("aoi_km2")),
@@ -336,7 +337,7 @@ def run(params: Params, root: Path, shared: Path, n_permutations: int = N_PERMUT
     crs = params.grid.crs
     world = scenario_stats(root, crs, n_permutations, seed)
     world.update(split_rankings(root, params.grid, params.reward.target_min_grade))
-    report: dict[str, Any] = {"root": str(root), "world": world,
+    report: dict[str, Any] = {"world": world,
                               "real_auc_quoted": {**REAL_AUC_QUOTED, "source": REAL_AUC_SOURCE}}
     if (shared / REAL_EMS).exists():
         real = real_aoi15_stats(shared, crs, n_permutations, seed)
