@@ -451,9 +451,9 @@ def fit_prior_model(train_tiles: Sequence[Tile], config: PriorMap, min_grade: in
                          f"pixels (grade >= {min_grade}); got "
                          f"{int(y_all.sum())} damaged of {len(y_all)} sampled")
     names = feature_names(config)
-    unknown = sorted(set(config.exclude_features) - set(names))
-    if unknown:
-        raise ValueError(f"baselines.prior.exclude_features: no feature {unknown[0]!r} "
+    strays = sorted(set(config.exclude_features) - set(names))
+    if strays:
+        raise ValueError(f"baselines.prior.exclude_features: no feature {strays[0]!r} "
                          f"(features: {', '.join(names)})")
     columns = [i for i in range(x_all.shape[1])
                if _varies(x_all[:, i]) and names[i] not in config.exclude_features]

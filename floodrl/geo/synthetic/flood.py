@@ -172,9 +172,10 @@ def damage_points(r_dmg: np.random.Generator, r_pts: np.random.Generator,
 
     ``hidden`` (per building, logits) is a spatially correlated field no input shows (debris,
     flow paths): it shifts the chance of a point of each flooded or near building in logits,
-    and every grade score by a quarter of it. ``velocity`` (per building, about 1 on average) is a flow-velocity proxy: the
-    score's depth term reads ``(1 - velocity_w) · depth + velocity_w · depth · velocity``, the
-    flow intensity that sets flash-flood damage more than depth alone.
+    and every grade score by a quarter of it. ``velocity`` (per building, about 1 on average)
+    is a flow-velocity proxy: the score's depth term reads ``(1 - velocity_w) · depth +
+    velocity_w · depth · velocity``, the flow intensity that sets flash-flood damage more than
+    depth alone.
 
     Returns:
         Per building: flood depth (m) and distance from the bank (m) and whether OSM holds it;
