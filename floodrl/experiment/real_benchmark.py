@@ -293,10 +293,18 @@ def _n_targets(tile: Tile, min_grade: int) -> int:
     return int(np.count_nonzero(tile.damage >= min_grade))
 
 
+def _shown(path: Path, root: Path) -> str:
+    """``path`` relative to ``root`` where it lies inside it, else its name only."""
+    try:
+        return str(Path(path).resolve().relative_to(root.resolve()))
+    except ValueError:
+        return Path(path).name
+
+
 def _store_report(store: RealStore, rows: pd.DataFrame, flown: Mapping[str, list[str]],
                   priors: Mapping[str, Mapping[str, Any]], prior_of: Mapping[str, str],
                   prior_sources: Mapping[str, str], context: Mapping[str, Any],
-                  params: Params) -> dict[str, Any]:
+                  params: Params, root: Path) -> dict[str, Any]:
     """``summary.json`` of one store."""
     confidence = params.evaluate.confidence
     blocks = {block: block_summary(rows[rows["block"] == block], f"{store.name}/{block}",
@@ -306,7 +314,7 @@ def _store_report(store: RealStore, rows: pd.DataFrame, flown: Mapping[str, list
         **context,
         "store": store.name,
         "description": DESCRIPTIONS[store.name],
-        "tile_store": str(store.folder),
+        "tile_store": _shown(store.folder, root),
         "store_hash": store.build["hash"],
         "store_rebuilt": store.rebuilt,
         "block_rule": VALIDATION_RULE if store.name == AOI15 else
@@ -393,7 +401,8 @@ def run_real_benchmark(raw_params: Mapping[str, Any], root: Path, data_dir: Path
                          str(paths.PRIOR) if (root / paths.PRIOR).is_file() else baselines_source),
                      "real_prior": f"real: the {len(aoi15.blocks.validation)} tiles of the "
                                    "aoi15 validation block"}
-    context = {"model": str(paths.MODEL), "root": str(root),
+    # The report names paths relative to the repository (no machine path in a result file).
+    context = {"model": str(paths.MODEL), "root": ".",
                "agent_label": method_labels(root / paths.TRAIN_METRICS)[AGENT],
                "n_seeds": len(seeds), "seeds": seeds, "baselines": baselines_source}
 
@@ -431,7 +440,7 @@ def run_real_benchmark(raw_params: Mapping[str, Any], root: Path, data_dir: Path
                 priors[block] = {"training_prior": evaluate_prior(train_prior, block_tiles),
                                  **priors[block]}
         report = _store_report(store, rows, flown, priors, prior_of, prior_sources, context,
-                               params)
+                               params, root)
         seen = sorted(set(block_of) & set(aoi15.blocks.validation)) if name != AOI15 else []
         report["real_prior_fitted_on"] = seen
         report["cautions"] = [

@@ -234,7 +234,10 @@ def test_a_small_real_run_end_to_end(trained_root: Path, tmp_path: Path, main: M
     sn8 = json.loads((out / "sn8" / "summary.json").read_text())
     # The blocks follow the rule on the whole store, whatever was flown.
     index = read_tile_index(work / "aoi15" / paths.TILE_INDEX)
-    blocks = validation_block(index, 1000.0)
+    sn8_tiles = sn8["block_tiles"][TEST]
+    blocks = validation_block(index, 1000.0, hold_out=sn8_tiles)
+    assert set(sn8_tiles) <= set(blocks.test)  # the SN8 window is never a validation tile
+    assert not any(p.startswith("/") for p in (aoi15["root"], aoi15["tile_store"]))
     assert aoi15["block_tiles"] == {VALIDATION: list(blocks.validation),
                                     TEST: list(blocks.test)}
     kept = set(index.loc[index["split"] != "excluded", "tile_id"])
