@@ -35,6 +35,7 @@ import yaml
 from floodrl import paths
 from floodrl.config import Params, as_dict, params_from_dict
 from floodrl.geo import pipeline_stages
+from floodrl.geo.download import sha256_file
 from floodrl.geo.pipeline_stages import run_fetch, run_tiles, run_vectors
 from floodrl.geo.tiles import TileSetError, verify_store
 from floodrl.io import atomic_dir, write_json_atomic, write_text_atomic
@@ -134,19 +135,11 @@ def store_params(raw: Mapping[str, Any], name: str, inputs: RealInputs
     return merged, params_from_dict(merged)
 
 
-def _file_digest(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def _tree_digests(path: Path, pattern: str = "*") -> dict[str, str]:
     """SHA-256 of a file, or of every file under a folder (by POSIX path relative to it)."""
     if path.is_file():
-        return {path.name: _file_digest(path)}
-    return {f.relative_to(path).as_posix(): _file_digest(f)
+        return {path.name: sha256_file(path)}
+    return {f.relative_to(path).as_posix(): sha256_file(f)
             for f in sorted(path.rglob(pattern)) if f.is_file()}
 
 
@@ -155,7 +148,7 @@ def _code_digest() -> str:
     tile model): a changed stage rebuilds the stores."""
     package = Path(pipeline_stages.__file__).parent
     files = {**_tree_digests(package, "*.py"),
-             "tile.py": _file_digest(package.parent / "tile.py")}
+             "tile.py": sha256_file(package.parent / "tile.py")}
     return hashlib.sha256(json.dumps(files, sort_keys=True).encode()).hexdigest()
 
 
