@@ -39,6 +39,14 @@ def error_line(error: BaseException) -> str:
     return str(error)
 
 
+def stage_logging() -> None:
+    """INFO logging as the stage CLIs print it, with the geodata and plotting libraries'
+    chatter held to warnings."""
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    for noisy in ("pyogrio", "fiona", "rasterio", "matplotlib"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+
+
 def stage_main(
     description: str, run: Callable[[Params, Path], Any], argv: list[str] | None = None
 ) -> int:
@@ -56,9 +64,7 @@ def stage_main(
     parser.add_argument("--params", type=Path, default=Path("params.yaml"))
     parser.add_argument("--root", type=Path, default=Path("."))
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    for noisy in ("pyogrio", "fiona", "rasterio", "matplotlib"):
-        logging.getLogger(noisy).setLevel(logging.WARNING)
+    stage_logging()
     try:
         params = load_params(
             args.root / args.params if not args.params.is_absolute() else args.params

@@ -23,13 +23,12 @@ which tiles are flown, for a quick check.
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 from pathlib import Path
 
 import yaml
 
-from floodrl.cli import USER_ERRORS, error_line
+from floodrl.cli import USER_ERRORS, error_line, stage_logging
 from floodrl.config import load_params
 from floodrl.experiment.real_benchmark import RealDataMissing, run_real_benchmark
 from floodrl.experiment.real_report import store_markdown
@@ -58,9 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-tiles", type=int, default=None,
                         help="fly at most K tiles per block and store (most damaged first)")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    for noisy in ("pyogrio", "fiona", "rasterio", "matplotlib"):
-        logging.getLogger(noisy).setLevel(logging.WARNING)
+    stage_logging()
     try:
         root = args.root.resolve()
         params_file = _under(root, args.params)

@@ -20,11 +20,10 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import logging
 import sys
 from pathlib import Path
 
-from floodrl.cli import USER_ERRORS, error_line
+from floodrl.cli import USER_ERRORS, error_line, stage_logging
 from floodrl.config import load_params
 from floodrl.experiment.transfer import markdown_report, run_transfer
 
@@ -42,9 +41,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="episodes per tile and method (default: evaluate.n_seeds)")
     parser.add_argument("--name", default=None, help="report title (default: --out's name)")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    for noisy in ("pyogrio", "fiona", "rasterio", "matplotlib"):
-        logging.getLogger(noisy).setLevel(logging.WARNING)
+    stage_logging()
     try:
         root = args.root.resolve()
         params = load_params(args.params if args.params.is_absolute() else root / args.params)
